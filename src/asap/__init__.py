@@ -1,0 +1,22 @@
+"""asap: Adaptive Single-Action Policies.
+
+Second-order (and first-order) sequential action control of control-affine nonlinear
+systems, with online estimation of parameters that enter the model linearly
+(Ennasr et al., "Adaptive single action control policies for linearly parameterized
+systems"). JAX in float64 throughout.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from asap.cost import Cost, QuadraticTrackingCost  # noqa: E402
+from asap.system import NotControlAffineError, System  # noqa: E402
+
+__all__ = [
+    "Cost",
+    "NotControlAffineError",
+    "QuadraticTrackingCost",
+    "System",
+]
+__version__ = "0.1.0"
