@@ -49,10 +49,10 @@ def integrate_final(
     return y
 
 
-def hermite_midpoints(xs: jax.Array, fs: jax.Array, dt: jax.Array) -> jax.Array:
-    """States halfway between grid points from the cubic Hermite interpolant.
+def hermite_midpoints(x_start, x_end, f_start, f_end, dt) -> jax.Array:
+    """States halfway through steps from the cubic Hermite interpolant.
 
-    With ``x_k`` and ``f_k = xdot(t_k)`` this is fourth-order accurate, as RK4 needs
-    for the backward adjoint integration.
+    With the states and time derivatives at both ends of a step this is
+    fourth-order accurate, as RK4 needs for the backward adjoint integration.
     """
-    return 0.5 * (xs[:-1] + xs[1:]) + (dt / 8.0) * (fs[:-1] - fs[1:])
+    return 0.5 * (x_start + x_end) + (dt / 8.0) * (f_start - f_end)

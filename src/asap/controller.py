@@ -1,0 +1,496 @@
+"""Sequential action control (SAC): one short action per cycle, eqs. (2)-(10).
+
+Each cycle, from the measured state ``x0`` at ``t0``:
+
+1. **predict** the motion over the horizon ``[t0, t0 + T]`` under the nominal control
+   ``u1``, eqs. (2)-(3). ``u1`` is what earlier cycles committed (accepted actions that
+   have not run out) and the default control (zero, the last control, or a constant)
+   elsewhere;
+2. integrate the adjoint ``rho`` (7) and, for second order, ``Omega`` (9) backwards;
+3. compute the **schedule** ``u2*(t)``, the best action value at every time of the
+   horizon: eq. (10) for second order, Ansari & Murphey's closed form for first order;
+4. choose the **application time** ``tau`` by the search of the SAC literature
+   (Ansari & Murphey 2016): ``argmin ||u2*_sat(t)|| + dJ/dlambda(t) + (t - t0)^beta``
+   over the search window (default the whole horizon), on sample boundaries;
+5. choose the **duration** ``lambda`` by backtracking: the longest of
+   ``lambda_max, lambda_max / 2, ...`` (never below one sample) whose simulated cost
+   change is negative; if none improves the cost, nothing is added ("apply nothing");
+6. saturate to the input bounds and **commit** the action: it is written into the
+   planned control, which recedes by one sample per cycle; the control over
+   ``[t0, t0 + ts]`` is the planned control's first sample.
+
+The needle is applied on ``[tau, tau + lambda]`` (it starts at ``tau``) because that is
+the placement for which (8) is the second derivative of the cost (paper notes).
+Durations are whole numbers of samples and actions start on sample boundaries, so the
+control over a sampling interval is one value: what :meth:`SAC.step` returns is exactly
+what the prediction assumed for that interval. Committing actions, rather than
+discarding those that start later than the current sample, is what lets a short
+horizon place a push at the right phase of a swing (without it neither order swings
+the cart-pendulum up).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asap._validation import as_positive, as_symmetric, as_vector
+from asap.adjoint import adjoints
+from asap.cost import Cost, QuadraticTrackingCost
+from asap.insertion import (
+    first_order_action,
+    insertion_gradient,
+    insertion_hessian,
+    quadratic_model,
+    second_order_action,
+)
+from asap.rollout import rollout
+from asap.system import System
+
+NominalMode = Literal["zero", "last"]
+
+
+class Plan(NamedTuple):
+    """Everything one SAC cycle computed, as arrays over the horizon grid.
+
+    Attributes
+    ----------
+    times: ``(N + 1,)`` the horizon grid ``t0 .. t0 + T``.
+    nominal_controls: ``(N, m)`` the nominal control ``u1`` of (2) on each prediction
+        step: actions committed earlier, the default control elsewhere.
+    nominal_states: ``(N + 1, n)`` the predicted trajectory under ``u1``.
+    nominal_cost: the predicted cost (3) under ``u1``.
+    adjoint: ``(N + 1, n)`` rho of (7).
+    second_adjoint: ``(N + 1, n, n)`` Omega of (9) (zeros for first order).
+    schedule: ``(N + 1, m)`` ``u2*(t)`` before saturation, for ``lambda = lambda_max``.
+    saturated_schedule: ``(N + 1, m)`` the schedule clipped to the input bounds.
+    insertion_gradient: ``(N + 1,)`` dJ/dlambda (6) of the saturated schedule.
+    insertion_hessian: ``(N + 1,)`` d2J/dlambda2 (8) of the saturated schedule
+        (zeros for first order).
+    regularised: ``(N + 1,)`` where ``lambda^2/2 Gamma + R`` was not positive definite
+        and was regularised (see :func:`asap.insertion.second_order_action`).
+    application_time: the chosen tau.
+    durations: ``(K,)`` the durations tried by the backtracking search.
+    candidate_values: ``(K, m)`` the saturated action value for each duration.
+    predicted_cost_changes: ``(K,)`` the local model's cost change for each.
+    simulated_cost_changes: ``(K,)`` the simulated cost change for each.
+    accepted: whether some duration improved the simulated cost.
+    duration: the chosen lambda (0 when nothing was accepted).
+    value: the chosen action value (``u1(tau)`` when nothing was accepted).
+    controls: ``(N, m)`` the committed control after this cycle (the nominal with
+        the accepted action written in).
+    applied_control: the control held over ``[t0, t0 + ts]``.
+    predicted_cost_change, simulated_cost_change: of the chosen action (0 if none).
+    """
+
+    times: jax.Array
+    nominal_controls: jax.Array
+    nominal_states: jax.Array
+    nominal_cost: jax.Array
+    adjoint: jax.Array
+    second_adjoint: jax.Array
+    schedule: jax.Array
+    saturated_schedule: jax.Array
+    insertion_gradient: jax.Array
+    insertion_hessian: jax.Array
+    regularised: jax.Array
+    application_time: jax.Array
+    durations: jax.Array
+    candidate_values: jax.Array
+    predicted_cost_changes: jax.Array
+    simulated_cost_changes: jax.Array
+    accepted: jax.Array
+    duration: jax.Array
+    value: jax.Array
+    controls: jax.Array
+    applied_control: jax.Array
+    predicted_cost_change: jax.Array
+    simulated_cost_change: jax.Array
+
+
+class ControllerState(NamedTuple):
+    """What a controller carries from one cycle to the next.
+
+    ``planned[k]`` is the control committed for prediction step ``k`` of the next
+    horizon: actions accepted in earlier cycles that have not run out yet, the
+    default control elsewhere.
+    """
+
+    theta: jax.Array  # the model parameters the controller predicts with
+    last_control: jax.Array  # the control applied over the previous sample
+    planned: jax.Array  # (N, m) the committed control over the next horizon
+
+
+class CycleInfo(NamedTuple):
+    """Per-cycle scalars recorded by closed-loop simulation."""
+
+    accepted: jax.Array
+    application_time: jax.Array
+    duration: jax.Array
+    predicted_cost_change: jax.Array
+    simulated_cost_change: jax.Array
+    nominal_cost: jax.Array
+    regularised: jax.Array
+
+
+@dataclass(frozen=True, eq=False)
+class SACSettings:
+    """The static configuration of a SAC controller (see :class:`SAC`)."""
+
+    horizon_steps: int
+    dt: float
+    samples_per_step: int
+    duration_steps: tuple[int, ...]
+    tau_window_steps: int
+    order: int
+    tau_exponent: float
+    desired_sensitivity: float
+
+
+class SAC:
+    """First- or second-order sequential action control of a :class:`~asap.System`.
+
+    Parameters
+    ----------
+    system:
+        The model the controller predicts with (its ``params`` are the controller's
+        parameter values unless ``theta`` is given to :meth:`plan`).
+    cost:
+        A :class:`~asap.Cost` (e.g. :class:`~asap.QuadraticTrackingCost`), eq. (3).
+    horizon:
+        Prediction horizon ``T`` in seconds (at least ``ts``).
+    ts:
+        Sampling period: the controller runs once per ``ts`` and holds its control.
+    order:
+        2 for second-order SAC (eq. (10), the paper's controller); 1 for first-order
+        SAC (Ansari & Murphey, IEEE T-RO 2016).
+    R:
+        Control weight, symmetric positive definite ``(m, m)`` (a scalar is ``R I``).
+    steps_per_sample:
+        Prediction steps per sampling period (RK4 step ``dt = ts / steps_per_sample``).
+    max_duration:
+        The longest action duration ``lambda_max`` tried; default ``8 ts``.
+    backtracks:
+        How many times the duration is halved (never below ``ts``); default 3.
+    tau_window:
+        Length of the window after ``t0`` searched for the application time; default
+        the whole horizon. 0 applies every action at once.
+    tau_exponent:
+        beta of the application-time criterion ``||u|| + dJ/dlambda + (t - t0)^beta``.
+    nominal:
+        The default control, where no action is committed: ``"zero"``, ``"last"``
+        (the control applied over the previous sample) or a constant vector.
+    desired_sensitivity:
+        First order only: ``alpha_d = desired_sensitivity * J(u1)`` (gamma < 0).
+    """
+
+    def __init__(
+        self,
+        system: System,
+        cost: Cost,
+        horizon: float,
+        ts: float,
+        order: int = 2,
+        *,
+        R=1.0,
+        steps_per_sample: int = 1,
+        max_duration: float | None = None,
+        backtracks: int = 3,
+        tau_window: float | None = None,
+        tau_exponent: float = 1.6,
+        nominal: NominalMode | np.ndarray = "zero",
+        desired_sensitivity: float = -5.0,
+    ) -> None:
+        if not isinstance(system, System):
+            raise TypeError(f"system must be an asap.System, got {type(system).__name__}")
+        if not isinstance(cost, Cost):
+            raise TypeError(f"cost must be an asap.Cost, got {type(cost).__name__}")
+        if isinstance(cost, QuadraticTrackingCost) and cost.n_states != system.n_states:
+            raise ValueError(
+                f"cost has {cost.n_states} states but system has {system.n_states}"
+            )
+        cost.check(system.n_states)
+        if order not in (1, 2):
+            raise ValueError(f"order must be 1 or 2, got {order!r}")
+        ts = as_positive("ts", ts)
+        horizon = as_positive("horizon", horizon)
+        if horizon < ts * (1 - 1e-9):
+            raise ValueError(f"horizon ({horizon} s) must be at least ts ({ts} s)")
+        if not isinstance(steps_per_sample, int | np.integer) or steps_per_sample < 1:
+            raise ValueError(f"steps_per_sample must be a positive integer, got {steps_per_sample}")
+        if not isinstance(backtracks, int | np.integer) or backtracks < 0:
+            raise ValueError(f"backtracks must be a non-negative integer, got {backtracks}")
+        dt = ts / steps_per_sample
+        horizon_steps = int(math.ceil(horizon / dt - 1e-9))
+        max_duration = 8 * ts if max_duration is None else as_positive("max_duration", max_duration)
+        if max_duration < ts * (1 - 1e-9):
+            raise ValueError(f"max_duration ({max_duration} s) must be at least ts ({ts} s)")
+        tau_window = (
+            horizon if tau_window is None else as_positive("tau_window", tau_window, allow_zero=True)
+        )
+        if tau_window > horizon * (1 + 1e-9):
+            raise ValueError(f"tau_window ({tau_window} s) must not exceed the horizon")
+        durations = []
+        for k in range(int(backtracks) + 1):
+            steps = max(int(round(max_duration / 2**k / dt)), steps_per_sample)
+            steps = min(steps, horizon_steps)
+            if steps not in durations:
+                durations.append(steps)
+        self.system = system
+        self.cost = cost
+        self.horizon = horizon_steps * dt
+        self.ts = ts
+        self.order = int(order)
+        self.R = as_symmetric("R", R, system.n_inputs, definite=True)
+        if isinstance(nominal, str):
+            if nominal not in ("zero", "last"):
+                raise ValueError(f"nominal must be 'zero', 'last' or a vector, got {nominal!r}")
+            self.nominal: str | np.ndarray = nominal
+        else:
+            self.nominal = np.clip(
+                as_vector("nominal", nominal, system.n_inputs), system.lower, system.upper
+            )
+        self.settings = SACSettings(
+            horizon_steps=horizon_steps,
+            dt=dt,
+            samples_per_step=int(steps_per_sample),
+            duration_steps=tuple(durations),
+            tau_window_steps=int(math.floor(tau_window / dt + 1e-9)),
+            order=self.order,
+            tau_exponent=float(tau_exponent),
+            desired_sensitivity=float(desired_sensitivity),
+        )
+        self._plan = jax.jit(self._plan_impl)
+        self._cycle = jax.jit(self.cycle)
+        self._state: ControllerState | None = None
+
+    # ------------------------------------------------------------------ pure core
+    def default_nominal(self) -> jax.Array:
+        """The default control before any action (``zero`` clipped to the bounds)."""
+        if isinstance(self.nominal, np.ndarray):
+            return jnp.asarray(self.nominal)
+        zero = np.clip(np.zeros(self.system.n_inputs), self.system.lower, self.system.upper)
+        return jnp.asarray(zero)
+
+    def init_state(self, theta=None) -> ControllerState:
+        """The controller state at the start of a run (its parameters, no action yet)."""
+        theta = self.system.params if theta is None else theta
+        theta = jnp.asarray(as_vector("theta", theta, self.system.n_params))
+        u_def = self.default_nominal()
+        planned = jnp.broadcast_to(u_def, (self.settings.horizon_steps, self.system.n_inputs))
+        return ControllerState(theta=theta, last_control=u_def, planned=planned)
+
+    def _plan_impl(self, theta, t0, x0, nominal_controls) -> Plan:
+        s = self.settings
+        system, cost = self.system, self.cost
+        second = s.order == 2
+        N = s.horizon_steps
+        dt = s.dt
+        R = jnp.asarray(self.R)
+        lower, upper = jnp.asarray(system.lower), jnp.asarray(system.upper)
+        times = t0 + dt * jnp.arange(N + 1)
+        # the nominal control u1 at each grid point (the last point keeps the last step's)
+        u1 = jnp.concatenate([nominal_controls, nominal_controls[-1:]], axis=0)
+
+        xs, J0 = rollout(system, cost, theta, t0, x0, nominal_controls, dt)
+        rho, omega = adjoints(system, cost, theta, times, xs, nominal_controls, second)
+        h = jax.vmap(lambda x: system.input_matrix(x, theta))(xs)  # (N+1, n, m)
+        h_rho = jnp.einsum("knm,kn->km", h, rho)
+        lam_max = s.duration_steps[0] * dt
+
+        if second:
+            gamma, delta = jax.vmap(
+                lambda t, x, u, r, o: quadratic_model(system, cost, theta, t, x, u, r, o)
+            )(times, xs, u1, rho, omega)
+
+            def action(k, lam):
+                return second_order_action(gamma[k], delta[k], h_rho[k], R, lam)
+
+            schedule, regularised = jax.vmap(lambda k: action(k, lam_max))(jnp.arange(N + 1))
+        else:
+            omega = jnp.zeros((N + 1, system.n_states, system.n_states))
+            alpha_d = s.desired_sensitivity * J0
+
+            def action(k, lam):
+                return first_order_action(h_rho[k], u1[k], R, alpha_d), jnp.asarray(False)
+
+            schedule = jax.vmap(lambda hr, u: first_order_action(hr, u, R, alpha_d))(h_rho, u1)
+            regularised = jnp.zeros(N + 1, dtype=bool)
+
+        saturated = jnp.clip(schedule, lower, upper)
+        grad = jax.vmap(lambda x, ua, u, r: insertion_gradient(system, theta, x, ua, u, r))(
+            xs, u1, saturated, rho
+        )
+        if second:
+            hess = jax.vmap(
+                lambda t, x, ua, u, r, o: insertion_hessian(
+                    system, cost, theta, t, x, ua, u, r, o
+                )
+            )(times, xs, u1, saturated, rho, omega)
+        else:
+            hess = jnp.zeros(N + 1)
+
+        # application time: the SAC literature's criterion over the search window;
+        # actions start on sample boundaries so that each sample holds one value
+        elapsed = times - t0
+        criterion = jnp.linalg.norm(saturated, axis=1) + grad + elapsed**s.tau_exponent
+        k_all = jnp.arange(N + 1)
+        in_window = (
+            (k_all <= s.tau_window_steps) & (k_all < N) & (k_all % s.samples_per_step == 0)
+        )
+        k_tau = jnp.argmin(jnp.where(in_window, criterion, jnp.inf))
+        tau = times[k_tau]
+
+        # duration: backtracking on the simulated cost
+        steps = jnp.asarray(s.duration_steps)
+        lams = steps * dt
+        k_step = jnp.arange(N)
+
+        def needle(n_steps, u):
+            on = (k_step >= k_tau) & (k_step < k_tau + n_steps)
+            return jnp.where(on[:, None], u[None, :], nominal_controls)
+
+        def candidate(n_steps, lam):
+            u_raw, _ = action(k_tau, lam)
+            u = jnp.clip(u_raw, lower, upper)
+            _, J = rollout(system, cost, theta, t0, x0, needle(n_steps, u), dt)
+            d1 = insertion_gradient(system, theta, xs[k_tau], u1[k_tau], u, rho[k_tau])
+            predicted = lam * d1
+            if second:
+                d2 = insertion_hessian(
+                    system, cost, theta, times[k_tau], xs[k_tau], u1[k_tau], u,
+                    rho[k_tau], omega[k_tau],
+                )
+                predicted = predicted + 0.5 * lam**2 * d2
+            return u, predicted, J - J0
+
+        values, predicted, simulated = jax.vmap(candidate)(steps, lams)
+        improves = simulated < -1e-12 * (1.0 + jnp.abs(J0))
+        accepted = jnp.any(improves)
+        j = jnp.argmax(improves)
+        controls = jnp.where(accepted, needle(steps[j], values[j]), nominal_controls)
+        return Plan(
+            times=times,
+            nominal_controls=nominal_controls,
+            nominal_states=xs,
+            nominal_cost=J0,
+            adjoint=rho,
+            second_adjoint=omega,
+            schedule=schedule,
+            saturated_schedule=saturated,
+            insertion_gradient=grad,
+            insertion_hessian=hess,
+            regularised=regularised,
+            application_time=tau,
+            durations=lams,
+            candidate_values=values,
+            predicted_cost_changes=predicted,
+            simulated_cost_changes=simulated,
+            accepted=accepted,
+            duration=jnp.where(accepted, lams[j], 0.0),
+            value=jnp.where(accepted, values[j], u1[k_tau]),
+            controls=controls,
+            applied_control=controls[0],
+            predicted_cost_change=jnp.where(accepted, predicted[j], 0.0),
+            simulated_cost_change=jnp.where(accepted, simulated[j], 0.0),
+        )
+
+    def advance(self, state: ControllerState, plan: Plan) -> ControllerState:
+        """Recede by one sample: keep what is committed beyond it, default after."""
+        sps = self.settings.samples_per_step
+        applied = plan.applied_control
+        fill = applied if (isinstance(self.nominal, str) and self.nominal == "last") else (
+            self.default_nominal()
+        )
+        planned = jnp.concatenate(
+            [plan.controls[sps:], jnp.broadcast_to(fill, (sps, self.system.n_inputs))], axis=0
+        )
+        return state._replace(last_control=applied, planned=planned)
+
+    def cycle(self, state: ControllerState, t, x) -> tuple[ControllerState, jax.Array, CycleInfo]:
+        """One pure, jittable controller cycle: ``(state, t, x) -> (state, u, info)``."""
+        plan = self._plan_impl(state.theta, t, x, state.planned)
+        info = CycleInfo(
+            accepted=plan.accepted,
+            application_time=plan.application_time,
+            duration=plan.duration,
+            predicted_cost_change=plan.predicted_cost_change,
+            simulated_cost_change=plan.simulated_cost_change,
+            nominal_cost=plan.nominal_cost,
+            regularised=jnp.any(plan.regularised),
+        )
+        return self.advance(state, plan), plan.applied_control, info
+
+    # ------------------------------------------------------------------ user API
+    def _check_point(self, t, x) -> tuple[jax.Array, jax.Array]:
+        x = as_vector("x", x, self.system.n_states)
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t}")
+        return jnp.asarray(t), jnp.asarray(x)
+
+    def plan(self, t0: float, x0, theta=None, nominal=None) -> Plan:
+        """Run one cycle from ``(t0, x0)`` and return all its diagnostics.
+
+        ``theta`` overrides the model parameters; ``nominal`` sets a constant nominal
+        control (default: what this controller has committed so far, the default
+        control elsewhere).
+        """
+        t, x = self._check_point(t0, x0)
+        state = self._state if self._state is not None else self.init_state()
+        theta = state.theta if theta is None else jnp.asarray(
+            as_vector("theta", theta, self.system.n_params)
+        )
+        if nominal is None:
+            controls = state.planned
+        else:
+            u1 = jnp.asarray(as_vector("nominal", nominal, self.system.n_inputs))
+            controls = jnp.broadcast_to(u1, state.planned.shape)
+        return self._plan(theta, t, x, controls)
+
+    def step(self, t: float, x) -> np.ndarray:
+        """The control to hold over ``[t, t + ts]`` from the measured state ``x``.
+
+        For a user's own real-time loop: call once per sampling period.
+        """
+        t, x = self._check_point(t, x)
+        if self._state is None:
+            self._state = self.init_state()
+        self._state, u, _ = self._cycle(self._state, t, x)
+        return np.asarray(u)
+
+    def reset(self, theta=None) -> None:
+        """Forget the last control; optionally set the model parameters."""
+        self._state = self.init_state(theta)
+
+    def set_params(self, theta) -> None:
+        """Set the model parameters used from the next cycle on (e.g. new estimates)."""
+        if self._state is None:
+            self._state = self.init_state()
+        theta = jnp.asarray(as_vector("theta", theta, self.system.n_params))
+        self._state = self._state._replace(theta=theta)
+
+    def time_cycle(self, t: float, x, repeats: int = 200) -> dict[str, float]:
+        """Compile, then time ``repeats`` cycles from ``(t, x)``: median and p95 in ms."""
+        t, x = self._check_point(t, x)
+        state = self.init_state()
+        start = time.perf_counter()
+        jax.block_until_ready(self._cycle(state, t, x))
+        compile_s = time.perf_counter() - start
+        samples = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(self._cycle(state, t, x))
+            samples.append(time.perf_counter() - start)
+        ms = np.asarray(samples) * 1e3
+        return {
+            "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)),
+            "compile_s": compile_s,
+        }

@@ -1,0 +1,91 @@
+"""Mode insertion gradient and Hessian, eqs. (6) and (8), and the local action model.
+
+For a nominal trajectory under a constant control ``u1`` and a needle of value ``u``
+applied on ``[tau, tau + lambda]`` (the needle *starts* at tau: (8) is the second
+derivative for that placement, see the paper notes),
+
+    J(lambda) - J(0) = lambda dJ/dlambda + lambda^2 / 2 d2J/dlambda2 + O(lambda^3).
+
+Because ``f = g + h u`` is affine in ``u``, (8) is a quadratic function of ``u``. Its
+Hessian is ``Gamma`` and minus its gradient at ``u = 0`` is ``Delta`` of eq. (10); both
+are taken here by automatic differentiation of (8) itself, so no closed form can carry
+a misprint into the controller (the test suite checks the printed closed form too).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from asap.cost import Cost
+from asap.system import System
+
+
+def insertion_gradient(system: System, theta, x, u1, u, rho) -> jax.Array:
+    """Eq. (6): ``rho^T (f(x, u) - f(x, u1))``."""
+    return rho @ (system.f(x, u, theta) - system.f(x, u1, theta))
+
+
+def insertion_hessian(
+    system: System, cost: Cost, theta, t, x, u1, u, rho, omega
+) -> jax.Array:
+    """Eq. (8) for a needle of value ``u`` starting at ``t`` on the nominal trajectory.
+
+    ``(f2 - f1)^T Omega (f2 - f1) + rho^T (A2 f2 + A1 f1 - 2 A1 f2) - dl/dx (f2 - f1)``
+    with ``A = df/dx``; the products ``A f`` are Jacobian-vector products.
+    """
+    f = system.f
+
+    def f_of_x(uu):
+        return lambda xx: f(xx, uu, theta)
+
+    f1 = f(x, u1, theta)
+    f2 = f(x, u, theta)
+    a2f2 = jax.jvp(f_of_x(u), (x,), (f2,))[1]
+    a1f1 = jax.jvp(f_of_x(u1), (x,), (f1,))[1]
+    a1f2 = jax.jvp(f_of_x(u1), (x,), (f2,))[1]
+    dl = jax.grad(cost.running_cost)(x, t)
+    df = f2 - f1
+    return df @ omega @ df + rho @ (a2f2 + a1f1 - 2.0 * a1f2) - dl @ df
+
+
+def quadratic_model(system: System, cost: Cost, theta, t, x, u1, rho, omega):
+    """``(Gamma, Delta)`` of eq. (10): (8) is ``1/2 u^T Gamma u - Delta^T u + const``."""
+
+    def hess(u):
+        return insertion_hessian(system, cost, theta, t, x, u1, u, rho, omega)
+
+    zero = jnp.zeros(system.n_inputs)
+    gamma = jax.hessian(hess)(zero)
+    delta = -jax.grad(hess)(zero)
+    return 0.5 * (gamma + gamma.T), delta
+
+
+def second_order_action(gamma, delta, h_rho, R, duration):
+    """Eq. (10): ``(l^2/2 Gamma + R)^-1 (l^2/2 Delta - l h^T rho)`` with ``l = duration``.
+
+    Where ``l^2/2 Gamma + R`` is not positive definite the local model has no
+    minimiser; its eigenvalues below the smallest eigenvalue of ``R`` are then raised
+    to it (the model is convexified along its directions of negative curvature, which
+    keeps the first-order descent direction there). Returns ``(u, regularised)``.
+    """
+    half_l2 = 0.5 * duration**2
+    M = half_l2 * gamma + R
+    M = 0.5 * (M + M.T)
+    eig, vec = jnp.linalg.eigh(M)
+    floor = jnp.min(jnp.linalg.eigvalsh(R))
+    regularised = eig[0] <= 1e-9 * floor
+    eig = jnp.where(eig <= 1e-9 * floor, jnp.maximum(eig, floor), eig)
+    rhs = half_l2 * delta - duration * h_rho
+    u = vec @ ((vec.T @ rhs) / eig)
+    return u, regularised
+
+
+def first_order_action(h_rho, u1, R, desired_sensitivity):
+    """First-order SAC (Ansari & Murphey 2016):
+
+    ``u2* = (Lambda + R)^-1 (Lambda u1 + h^T rho alpha_d)``, ``Lambda = h^T rho rho^T h``,
+    the minimiser of ``1/2 (dJ/dlambda(u) - alpha_d)^2 + 1/2 u^T R u``.
+    """
+    lam = jnp.outer(h_rho, h_rho)
+    return jnp.linalg.solve(lam + R, lam @ u1 + h_rho * desired_sensitivity)
