@@ -44,18 +44,18 @@ and a controller differentiates ``f`` twice (eq. (9)). The model therefore uses
 
 With ``eps = SPEED_EPSILON = 1e-8 m/s`` the hydrodynamic terms differ from the exact
 ones by a relative ``O((eps / (V cos(alpha / 2)))^2)``: below 1e-10 for ``V >= 1 mm/s``
-and ``|alpha| <= 90 deg``, round-off at glide speeds. At rest (``v1 = v3 = 0``) ``alpha_eps = 0`` and the lift, drag and
-hydrodynamic moment vanish (they are ``O(V^2)``), leaving buoyancy, the restoring
-moments and the inertial coupling; ``f`` and its first and second derivatives are
-finite there (the Hessian of the hydrodynamic terms is ``O(1)``, third derivatives
-``O(1 / eps)``). One more place is special: exact backward motion (``v1 < 0``,
-``v3 = 0``), where ``atan2`` jumps from ``+pi`` to ``-pi`` and the exact model's lift
-and pitch moment are discontinuous. The smoothed model passes through ``alpha = 0``
-there within ``|v3| ~ eps^2 / |v1|``; the quadratic hydrodynamic model is meaningless
-at such angles of attack anyway.
+and ``|alpha| <= 90 deg``, round-off at glide speeds. At rest (``v1 = v3 = 0``)
+``alpha_eps = 0`` and the lift, drag and hydrodynamic moment vanish (they are
+``O(V^2)``), leaving buoyancy, the restoring moments and the inertial coupling; ``f``
+and its first and second derivatives are finite there (the Hessian of the hydrodynamic
+terms is ``O(1)``, third derivatives ``O(1 / eps)``). One more place is special: exact
+backward motion (``v1 < 0``, ``v3 = 0``), where ``atan2`` jumps from ``+pi`` to ``-pi``
+and the exact model's lift and pitch moment are discontinuous. The smoothed model passes
+through ``alpha = 0`` there within ``|v3| ~ eps^2 / |v1|``; the quadratic hydrodynamic
+model is meaningless at such angles of attack anyway.
 
-Parameters
-----------
+Parameter values
+----------------
 The paper takes its "true" parameters from its reference [22] without listing them.
 The defaults are the one complete public set found, the Grace simulator of
 COLAB2/GraceMIDCA (``midca/domains/grace/GraceAct.py``, function ``grace_dynam``), as
@@ -255,9 +255,7 @@ def smoothed_speed_and_alpha(
     speed = jnp.sqrt(v1**2 + v3**2 + eps_sq)
     # Both branches are finite everywhere (|v1| keeps the unused one away from 0/0),
     # so that the derivatives through jnp.where stay finite.
-    denominator = jnp.where(
-        v1 >= 0.0, v1 + speed, (v3**2 + eps_sq) / (speed + jnp.abs(v1))
-    )
+    denominator = jnp.where(v1 >= 0.0, v1 + speed, (v3**2 + eps_sq) / (speed + jnp.abs(v1)))
     return speed, 2.0 * jnp.arctan(v3 / denominator)
 
 
@@ -268,9 +266,7 @@ def _kinematics(x: jax.Array) -> jax.Array:
     return jnp.stack([v1 * c + v3 * s, -v1 * s + v3 * c, w2])
 
 
-def glider_regressor(
-    x: jax.Array, u: jax.Array, speed_epsilon: float = SPEED_EPSILON
-) -> jax.Array:
+def glider_regressor(x: jax.Array, u: jax.Array, speed_epsilon: float = SPEED_EPSILON) -> jax.Array:
     """The regressors ``phi`` of (27)-(29), one row per equation, ``(3, 6)``.
 
     Row ``i`` times the lumped parameters ``theta_i1 .. theta_i6`` is the
