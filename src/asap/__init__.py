@@ -10,13 +10,22 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from asap.adaptive import AdaptiveSAC  # noqa: E402
+from asap.controller import SAC, Plan  # noqa: E402
 from asap.cost import Cost, QuadraticTrackingCost  # noqa: E402
+from asap.simulation import SimulationResult, simulate, simulate_batch  # noqa: E402
 from asap.system import NotControlAffineError, System  # noqa: E402
 
 __all__ = [
+    "SAC",
+    "AdaptiveSAC",
     "Cost",
     "NotControlAffineError",
+    "Plan",
     "QuadraticTrackingCost",
+    "SimulationResult",
     "System",
+    "simulate",
+    "simulate_batch",
 ]
 __version__ = "0.1.0"

@@ -231,9 +231,9 @@ class SAC:
         max_duration = 8 * ts if max_duration is None else as_positive("max_duration", max_duration)
         if max_duration < ts * (1 - 1e-9):
             raise ValueError(f"max_duration ({max_duration} s) must be at least ts ({ts} s)")
-        tau_window = (
-            horizon if tau_window is None else as_positive("tau_window", tau_window, allow_zero=True)
-        )
+        if tau_window is None:
+            tau_window = horizon
+        tau_window = as_positive("tau_window", tau_window, allow_zero=True)
         if tau_window > horizon * (1 + 1e-9):
             raise ValueError(f"tau_window ({tau_window} s) must not exceed the horizon")
         durations = []

@@ -60,7 +60,9 @@ class Cost:
             try:
                 val = fn(x, jnp.asarray(0.0))
             except Exception as exc:  # noqa: BLE001 - re-raised with context
-                raise TypeError(f"cost.{label}(x, t) failed on x of shape ({n_states},): {exc}")
+                raise TypeError(
+                    f"cost.{label}(x, t) failed on x of shape ({n_states},): {exc}"
+                ) from exc
             if jnp.shape(val) != ():
                 raise ValueError(f"cost.{label}(x, t) must return a scalar, got {jnp.shape(val)}")
 

@@ -301,6 +301,17 @@ def simulate(
         )
         timing = "per-cycle"
 
+    return _result(
+        plant, cost, ts, K, substeps, engine, timing, x0, xs, us, dcosts, infos, bads,
+        cycle_times, meta,
+    )
+
+
+def _result(
+    plant, cost, ts, K, substeps, engine, timing, x0, xs, us, dcosts, infos, bads,
+    cycle_times, meta,
+) -> SimulationResult:
+    """Assemble a :class:`SimulationResult` from the arrays of one run."""
     xs = np.asarray(xs)
     all_times = np.arange(K + 1) * ts
     states = np.concatenate([np.asarray(x0)[None], xs], axis=0)
@@ -337,6 +348,66 @@ def simulate(
         info=info,
         meta=meta_all,
     )
+
+
+
+def simulate_batch(
+    plant: System,
+    controller: Controller,
+    x0s,
+    t_final: float,
+    thetas,
+    *,
+    substeps: int = 10,
+    cost: Cost | None = None,
+    metas: list[Mapping[str, Any]] | None = None,
+) -> list[SimulationResult]:
+    """Run a batch of closed loops that share a plant and a controller structure.
+
+    Run ``i`` starts from ``x0s[i]`` with the controller's initial parameters
+    ``thetas[i]``. The runs are batched with ``jax.vmap`` into one compiled program
+    and give the same results as :func:`simulate` with ``engine="scan"`` run by run.
+    ``cycle_time`` is the batch's wall time divided by cycles and runs.
+    """
+    thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
+    x0s = np.atleast_2d(np.asarray(x0s, dtype=np.float64))
+    B = thetas.shape[0]
+    if x0s.shape[0] == 1 and B > 1:
+        x0s = np.repeat(x0s, B, axis=0)
+    if x0s.shape != (B, plant.n_states):
+        raise ValueError(f"x0s must have shape ({B}, {plant.n_states}), got {x0s.shape}")
+    if not np.all(np.isfinite(x0s)) or not np.all(np.isfinite(thetas)):
+        raise ValueError("x0s and thetas must be finite")
+    t_final = as_positive("t_final", t_final)
+    ts = controller.ts
+    K = int(math.floor(t_final / ts + 1e-9))
+    if K < 1:
+        raise ValueError(f"t_final ({t_final}) must be at least one sample ts ({ts})")
+    cost = controller.cost if cost is None else cost
+    times = jnp.arange(K) * ts
+    states = [controller.init_state(th) for th in thetas]
+    state0 = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    run = jax.jit(
+        jax.vmap(
+            closed_loop(controller, plant, cost, jnp.asarray(plant.params), substeps),
+            in_axes=(0, 0, None),
+        )
+    )
+    jax.block_until_ready(run(state0, jnp.asarray(x0s), times))
+    start = time.perf_counter()
+    xs, us, dcosts, infos, bads = jax.block_until_ready(run(state0, jnp.asarray(x0s), times))
+    per_cycle = (time.perf_counter() - start) / (K * B)
+    results = []
+    for i in range(B):
+        take = lambda a, i=i: a[i]  # noqa: E731
+        results.append(
+            _result(
+                plant, cost, ts, K, substeps, "batch", "amortised", x0s[i], take(xs),
+                take(us), take(dcosts), jax.tree_util.tree_map(take, infos), take(bads),
+                np.full(K, per_cycle), None if metas is None else metas[i],
+            )
+        )
+    return results
 
 
 def _loop(controller, plant, cost, plant_theta, substeps, state0, x0, times, progress):

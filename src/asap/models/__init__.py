@@ -1,5 +1,6 @@
 """Models shipped with asap, each in its own module with its parameters' provenance."""
 
 from asap.models.cart_pendulum import cart_pendulum
+from asap.models.glider import GliderParameters, glider, glider_physical, lumped_parameters
 
-__all__ = ["cart_pendulum"]
+__all__ = ["GliderParameters", "cart_pendulum", "glider", "glider_physical", "lumped_parameters"]

@@ -1,0 +1,137 @@
+"""The indirect adaptive loop of Fig. 2: estimates feed the controller every cycle.
+
+At each sample an :class:`~asap.estimation.OnlineEstimator` processes the measured
+state and the input held over the last period; its estimate becomes the parameter
+vector the SAC controller predicts with, eqs. (2)-(3), and synthesises with, eq. (10),
+in the same cycle (certainty equivalence).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asap._validation import as_vector
+from asap.controller import SAC, ControllerState, CycleInfo
+from asap.estimation import OnlineEstimator, OnlineState
+
+
+class AdaptiveState(NamedTuple):
+    """The controller's and the estimator's state."""
+
+    controller: ControllerState
+    estimator: OnlineState
+
+
+class AdaptiveCycleInfo(NamedTuple):
+    """Per-cycle record of the adaptive loop (the controller's, plus estimation)."""
+
+    accepted: jax.Array
+    application_time: jax.Array
+    duration: jax.Array
+    predicted_cost_change: jax.Array
+    simulated_cost_change: jax.Array
+    nominal_cost: jax.Array
+    regularised: jax.Array
+    theta: jax.Array  # (p,) the estimate used in this cycle
+    prediction_error: jax.Array  # (rows,) a priori regression error eps, NaN if no update
+    excitation: jax.Array  # (groups,) smallest eigenvalue of the windowed information
+    estimation_skipped: jax.Array  # the sample was rejected as non-finite
+
+
+class AdaptiveSAC:
+    """Adaptive single-action control: ``controller`` with online ``estimator``.
+
+    Parameters
+    ----------
+    controller:
+        A :class:`~asap.SAC` whose model is linear in the estimated parameters.
+    estimator:
+        An :class:`~asap.estimation.OnlineEstimator` for the same system and sampling
+        period.
+    """
+
+    def __init__(self, controller: SAC, estimator: OnlineEstimator) -> None:
+        if not isinstance(controller, SAC):
+            raise TypeError(f"controller must be an asap.SAC, got {type(controller).__name__}")
+        if not isinstance(estimator, OnlineEstimator):
+            raise TypeError(
+                f"estimator must be an asap.estimation.OnlineEstimator, got "
+                f"{type(estimator).__name__}"
+            )
+        est_system = estimator.parameterisation.system
+        if (
+            est_system.n_states != controller.system.n_states
+            or est_system.n_inputs != controller.system.n_inputs
+            or est_system.n_params != controller.system.n_params
+        ):
+            raise ValueError("estimator and controller must be for the same system dimensions")
+        if not np.isclose(estimator.ts, controller.ts):
+            raise ValueError(
+                f"estimator.ts ({estimator.ts}) must equal controller.ts ({controller.ts})"
+            )
+        self.controller = controller
+        self.estimator = estimator
+        self._cycle = jax.jit(self.cycle)
+        self._state: AdaptiveState | None = None
+
+    @property
+    def system(self):
+        return self.controller.system
+
+    @property
+    def cost(self):
+        return self.controller.cost
+
+    @property
+    def ts(self) -> float:
+        return self.controller.ts
+
+    def init_state(self, theta=None) -> AdaptiveState:
+        """Start from the initial estimate ``theta`` (default: the model's parameters)."""
+        theta = self.system.params if theta is None else as_vector(
+            "theta", theta, self.system.n_params
+        )
+        return AdaptiveState(
+            controller=self.controller.init_state(theta),
+            estimator=self.estimator.init(jnp.asarray(theta)),
+        )
+
+    def cycle(self, state: AdaptiveState, t, x):
+        """Estimate from ``x``, then run one SAC cycle with the new estimate (pure)."""
+        est = self.estimator.update(state.estimator, x, state.controller.last_control)
+        theta = self.estimator.estimate(est)
+        cstate = state.controller._replace(theta=theta)
+        cstate, u, info = self.controller.cycle(cstate, t, x)
+        full = AdaptiveCycleInfo(
+            **info._asdict(),
+            theta=theta,
+            prediction_error=est.eps,
+            excitation=est.excitation,
+            estimation_skipped=est.skipped,
+        )
+        return AdaptiveState(cstate, est), u, full
+
+    def step(self, t: float, x) -> np.ndarray:
+        """The control to hold over ``[t, t + ts]``, after updating the estimates."""
+        t, x = self.controller._check_point(t, x)
+        if self._state is None:
+            self._state = self.init_state()
+        self._state, u, _ = self._cycle(self._state, t, x)
+        return np.asarray(u)
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """The current full parameter estimate."""
+        if self._state is None:
+            return np.asarray(self.system.params)
+        return np.asarray(self.estimator.estimate(self._state.estimator))
+
+    def reset(self, theta=None) -> None:
+        self._state = self.init_state(theta)
+
+
+__all__ = ["AdaptiveCycleInfo", "AdaptiveSAC", "AdaptiveState", "CycleInfo"]
