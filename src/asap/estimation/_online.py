@@ -20,6 +20,16 @@ from asap.estimation._parameterisation import LinearParameterisation
 from asap.estimation._rls import ContinuousRLS, DiscreteRLS, RLSState
 
 
+def _smallest_eigenvalue(s: jax.Array) -> jax.Array:
+    """Smallest eigenvalue of a symmetric matrix; closed form for the common 1x1 and 2x2."""
+    if s.shape[0] == 1:
+        return s[0, 0]
+    if s.shape[0] == 2:
+        half_trace = 0.5 * (s[0, 0] + s[1, 1])
+        return half_trace - jnp.hypot(0.5 * (s[0, 0] - s[1, 1]), s[0, 1])
+    return jnp.linalg.eigvalsh(s)[0]
+
+
 class OnlineState(NamedTuple):
     """State of an :class:`OnlineEstimator` (a pytree).
 
@@ -90,6 +100,21 @@ class OnlineEstimator:
     Call ``update(state, x_k, u_prev)`` at each sample ``t_k`` with the measured state
     and the input held over the period that just ended (ignored at the first sample);
     ``estimate(state)`` is then the estimate to use for the control at ``t_k``.
+
+    Examples
+    --------
+    A closed loop with certainty equivalence (Fig. 2), one cycle per sample::
+
+        est = OnlineEstimator(LinearParameterisation(model), DiscreteRLS(3, p0=5e4), ts)
+
+        def cycle(carry, _):
+            x, u_prev, s = carry
+            s = est.update(s, x, u_prev)             # regression at t_k
+            u = controller(x, est.estimate(s))       # control with the latest estimate
+            x_next = plant(x, u)                     # u held over [t_k, t_k + ts]
+            return (x_next, u, s), (x, u, est.estimate(s), s.eps)
+
+        jax.lax.scan(cycle, (x0, u0, est.init(theta0)), None, length=n)
     """
 
     parameterisation: LinearParameterisation
@@ -194,7 +219,7 @@ class OnlineEstimator:
             s = w * info + (1.0 - w) * (phig.T / m) @ phig
             new_info.append(jnp.where(ok, s, info))
             eps = eps.at[rows].set(jnp.where(ok, upd.eps, jnp.nan))
-        excitation = jnp.stack([jnp.linalg.eigvalsh(s)[0] for s in new_info])
+        excitation = jnp.stack([_smallest_eigenvalue(s) for s in new_info])
         finite_x = jnp.all(jnp.isfinite(jnp.asarray(x, dtype=jnp.float64)))
         # rejected: a non-finite measurement, or a propagation or update that failed
         skipped = ~finite_x | (state.filters.primed & ~valid) | bad_update

@@ -137,7 +137,9 @@ class LinearParameterisation:
             else tuple(range(system.n_params))
         )
         thetas = _parameter_samples(system.params, candidates)
-        depends = _dependence(system, states, inputs, thetas, candidates)  # (n, len(cand))
+        jac, hess, f = _analyse(system, states, inputs, thetas, candidates)
+        # a non-finite derivative is not independence: the linearity check reports it
+        depends = np.any((jac != 0) | ~np.isfinite(jac), axis=(0, 1))  # (n, candidates)
         if rows is None:
             rows_ = tuple(int(i) for i in np.nonzero(depends.any(axis=1))[0])
             if not rows_:
@@ -157,8 +159,9 @@ class LinearParameterisation:
         if unknown is None:
             unknown_ = tuple(c for c, e in zip(candidates, entering, strict=True) if e)
         else:
-            missing = [system.param_names[c] for c, e in zip(candidates, entering, strict=True)
-                       if not e]
+            missing = [
+                system.param_names[c] for c, e in zip(candidates, entering, strict=True) if not e
+            ]
             if missing:
                 raise ValueError(
                     f"unknown: parameter(s) {missing} enter none of the selected state "
@@ -168,7 +171,7 @@ class LinearParameterisation:
             unknown_ = candidates
         keep = [candidates.index(j) for j in unknown_]
         structure = depends[np.ix_(list(rows_), keep)]
-        _check_linear(system, states, inputs, rows_, unknown_)
+        _check_linear(system, hess, f, rows_, unknown_, keep)
         if joint:
             groups = (EstimatorGroup(tuple(range(len(rows_))), tuple(range(len(unknown_)))),)
         else:
@@ -213,9 +216,7 @@ class LinearParameterisation:
             return jnp.asarray(self.system.params)
         base = jnp.asarray(base, dtype=jnp.float64)
         if base.shape != (self.system.n_params,):
-            raise ValueError(
-                f"base must have shape ({self.system.n_params},), got {base.shape}"
-            )
+            raise ValueError(f"base must have shape ({self.system.n_params},), got {base.shape}")
         return base
 
     def full_params(self, theta_u: jax.Array, base: jax.Array | None = None) -> jax.Array:
@@ -294,47 +295,38 @@ def _parameter_samples(params: np.ndarray, candidates: tuple[int, ...]) -> list[
     return out
 
 
-def _dependence(system, states, inputs, thetas, candidates) -> np.ndarray:
-    """``(n, len(candidates))``: whether ``f_i`` depends on parameter ``j`` at some sample."""
+def _analyse(system, states, inputs, thetas, candidates):
+    """Jacobian, Hessian and value of ``f`` in the candidate parameters at every sample.
+
+    Returns arrays of shapes ``(T, K, n, c)``, ``(T, K, n, c, c)`` and ``(T, K, n)`` for
+    ``T`` parameter samples, ``K`` state/input samples and ``c`` candidates. One compiled
+    call: op-by-op dispatch of the nested derivatives is far slower to set up.
+    """
     idx = jnp.asarray(candidates)
 
-    def jac(x, u, theta):
-        return jax.jacfwd(lambda t: system.dynamics(x, u, theta.at[idx].set(t)))(theta[idx])
+    def at(x, u, theta):
+        def f_c(t):
+            return system.dynamics(x, u, theta.at[idx].set(t))
 
-    dep = np.zeros((system.n_states, len(candidates)), dtype=bool)
-    for theta in thetas:
-        j = np.asarray(
-            jax.vmap(jac, in_axes=(0, 0, None))(
-                jnp.asarray(states), jnp.asarray(inputs), jnp.asarray(theta)
-            )
-        )
-        # a non-finite derivative is not independence: the linearity check reports it
-        dep |= np.any((j != 0) | ~np.isfinite(j), axis=0)
-    return dep
+        t = theta[idx]
+        return jax.jacfwd(f_c)(t), jax.hessian(f_c)(t), f_c(t)
+
+    out = jax.jit(jax.vmap(jax.vmap(at, in_axes=(0, 0, None)), in_axes=(None, None, 0)))(
+        jnp.asarray(states), jnp.asarray(inputs), jnp.asarray(np.stack(thetas))
+    )
+    return tuple(np.asarray(a) for a in out)
 
 
-def _check_linear(system, states, inputs, rows, unknown) -> None:
-    """Raise :class:`NotLinearInParametersError` unless ``d2 f_rows / d theta_U2 = 0``."""
-    idx = jnp.asarray(unknown)
-    rows_ = jnp.asarray(rows)
+def _check_linear(system, hess, f, rows, unknown, cols) -> None:
+    """Raise :class:`NotLinearInParametersError` unless ``d2 f_rows / d theta_U2 = 0``.
 
-    def f_u(t, x, u, theta):
-        return system.dynamics(x, u, theta.at[idx].set(t))[rows_]
-
-    worst = np.zeros((len(rows), len(unknown), len(unknown)))
-    scale = 1.0
-    for theta in _parameter_samples(system.params, unknown):
-        theta_j = jnp.asarray(theta)
-        hess = jax.vmap(lambda x, u, th=theta_j: jax.hessian(f_u)(th[idx], x, u, th))(
-            jnp.asarray(states), jnp.asarray(inputs)
-        )  # (k, rows, p, p)
-        f = jax.vmap(lambda x, u, th=theta_j: f_u(th[idx], x, u, th))(
-            jnp.asarray(states), jnp.asarray(inputs)
-        )
-        hess = np.asarray(hess)
-        worst = np.maximum(worst, np.where(np.isfinite(hess), np.abs(hess), np.inf).max(axis=0))
-        f = np.asarray(f)
-        scale = max(scale, 1.0 + float(np.max(np.abs(f[np.isfinite(f)]), initial=0.0)))
+    ``hess`` and ``f`` come from :func:`_analyse`; ``cols`` locate ``unknown`` among its
+    candidates. The test is exact for a linear map, whose Hessian vanishes identically.
+    """
+    hess = hess[:, :, list(rows)][..., cols, :][..., cols]
+    f = f[:, :, list(rows)]
+    worst = np.where(np.isfinite(hess), np.abs(hess), np.inf).max(axis=(0, 1))
+    scale = 1.0 + float(np.max(np.abs(f[np.isfinite(f)]), initial=0.0))
     bad = np.argwhere(worst > 1e-8 * scale)
     if bad.size:
         r, j, k = (int(i) for i in bad[0])

@@ -105,9 +105,7 @@ class _RLSBase:
         hi = _optional_positive("max_eigenvalue", self.max_eigenvalue)
         lo = _optional_positive("min_eigenvalue", self.min_eigenvalue)
         if hi is not None and lo is not None and lo > hi:
-            raise ValueError(
-                f"min_eigenvalue ({lo}) must not exceed max_eigenvalue ({hi})"
-            )
+            raise ValueError(f"min_eigenvalue ({lo}) must not exceed max_eigenvalue ({hi})")
         set_(self, "max_eigenvalue", hi)
         set_(self, "min_eigenvalue", lo)
         reset = _optional_positive("reset_trace", self.reset_trace)
@@ -231,7 +229,10 @@ def _information_update(theta, P, eps, phi, weight, lam, dead_zone):
         eps = jnp.where(active, eps, 0.0)
     noise = 1.0 / weight  # the observation "noise variance" m (discrete) or m^2/ts
     s = lam * jnp.diag(noise) + phi @ P @ phi.T
-    gain = jnp.linalg.solve(s, phi @ P).T  # P phi^T s^-1, (p, q)
+    if phi.shape[0] == 1:
+        gain = (phi @ P).T / s[0, 0]  # the scalar case of (15): no solve to compile
+    else:
+        gain = jnp.linalg.solve(s, phi @ P).T  # P phi^T s^-1, (p, q)
     theta_new = theta + gain @ eps
     a = jnp.eye(P.shape[0]) - gain @ phi
     P_new = (a @ P @ a.T + lam * (gain * noise) @ gain.T) / lam
@@ -326,8 +327,9 @@ class ContinuousRLS(_RLSBase):
         super().__post_init__()
         object.__setattr__(self, "ts", as_positive("ts", self.ts))
         object.__setattr__(
-            self, "forgetting_rate", as_positive("forgetting_rate", self.forgetting_rate,
-                                                 allow_zero=True)
+            self,
+            "forgetting_rate",
+            as_positive("forgetting_rate", self.forgetting_rate, allow_zero=True),
         )
 
     def _information(self, m):
