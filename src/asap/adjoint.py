@@ -1,49 +1,45 @@
 """The adjoints of the nominal trajectory: rho of eq. (7) and Omega of eq. (9).
 
-    rhodot   = -dl/dx^T - A^T rho,                               rho(t_f)   = dm/dx^T
-    Omegadot = -A^T Omega - Omega A - d2l/dx2 - sum_i rho_i d2f_i/dx2,  Omega(t_f) = d2m/dx2
+    rhodot   = -dl/dx^T - A^T rho,                                     rho(t_f)   = dm/dx^T
+    Omegadot = -A^T Omega - Omega A - d2l/dx2 - sum_i rho_i d2f_i/dx2, Omega(t_f) = d2m/dx2
 
-with ``A = df/dx`` along the nominal trajectory. rho is the gradient of the cost-to-go
-with respect to the state, Omega its Hessian (checked against automatic
-differentiation of the rollout in the tests). All state derivatives are evaluated once,
-in parallel, at the grid points and at the cubic Hermite midpoints; the backward RK4 sweep
-then only does linear algebra.
+rho(t) is the gradient of the cost-to-go with respect to the state at t and Omega(t)
+its Hessian. They are integrated here as the *discrete adjoint* of the RK4 prediction:
+with ``F_k = d x_{k+1} / d x_k`` the Jacobian of one RK4 step and ``j_k`` the running
+cost it accumulates,
+
+    rho_k   = dj_k/dx + F_k^T rho_{k+1}
+    Omega_k = d2/dx2 (j_k + rho_{k+1}^T x_{k+1}(x)) + F_k^T Omega_{k+1} F_k
+
+which is a fourth-order integration of (7) and (9) (the adjoint of a Runge-Kutta method
+is a Runge-Kutta method of the same order) and at the same time the exact gradient and
+Hessian of the predicted cost, so prediction and synthesis never disagree. All step
+derivatives are evaluated in parallel; the sequential sweeps are one matrix-vector,
+respectively two matrix-matrix products per step, which is what makes a cycle fast.
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from asap.cost import Cost
-from asap.integrators import hermite_midpoints
+from asap.integrators import rk4_step
 from asap.system import System
 
 
-class Linearisation(NamedTuple):
-    """State derivatives of the nominal dynamics and running cost at a set of points."""
+def step_map(system: System, cost: Cost, theta, dt):
+    """One RK4 prediction step ``(x, t, u) -> (x_next, running cost accrued)``."""
 
-    A: jax.Array  # (k, n, n) df/dx
-    dl: jax.Array  # (k, n) dl/dx
-    d2l: jax.Array | None  # (k, n, n)
-    d2f: jax.Array | None  # (k, n, n, n) d2f_i/dx2
+    def step(x, t, u):
+        def field(y, tt):
+            xx = y[:-1]
+            return jnp.concatenate([system.f(xx, u, theta), cost.running_cost(xx, tt)[None]])
 
+        y = rk4_step(field, jnp.concatenate([x, jnp.zeros(1, x.dtype)]), t, dt)
+        return y[:-1], y[-1]
 
-def linearise(system: System, cost: Cost, theta, xs, ts, us, second_order: bool):
-    """Derivatives along ``xs`` at times ``ts`` under the controls ``us`` (one per point)."""
-
-    def at(x, t, u1):
-        A = system.state_jacobian(x, u1, theta)
-        dl = jax.grad(cost.running_cost)(x, t)
-        if not second_order:
-            return A, dl, None, None
-        d2l = jax.hessian(cost.running_cost)(x, t)
-        d2f = jax.hessian(lambda xx: system.f(xx, u1, theta))(x)
-        return A, dl, d2l, d2f
-
-    return Linearisation(*jax.vmap(at)(xs, ts, us))
+    return step
 
 
 def adjoints(
@@ -55,63 +51,42 @@ def adjoints(
     controls: jax.Array,
     second_order: bool,
 ):
-    """Integrate (7) and, if ``second_order``, (9) backwards with RK4 on the grid.
+    """rho (7) and, if ``second_order``, Omega (9) on the prediction grid.
 
     ``xs`` are the nominal states on the uniform grid ``times`` (``N + 1`` points) and
-    ``controls[k]`` the nominal control held over step ``k``. Each step is linearised
-    at its start, middle and end under its own control, so a control that switches
-    at a grid point is integrated exactly as the forward rollout saw it. Returns
-    ``(rho, omega)``, ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None`` for
-    first order).
+    ``controls[k]`` the nominal control held over step ``k``. Returns ``(rho, omega)``,
+    ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None`` for first order).
     """
     dt = times[1] - times[0]
-    f = jax.vmap(lambda x, u: system.f(x, u, theta))
-    f_start, f_end = f(xs[:-1], controls), f(xs[1:], controls)
-    mids = hermite_midpoints(xs[:-1], xs[1:], f_start, f_end, dt)
-    t_mid = 0.5 * (times[:-1] + times[1:])
-    start = linearise(system, cost, theta, xs[:-1], times[:-1], controls, second_order)
-    half = linearise(system, cost, theta, mids, t_mid, controls, second_order)
-    end = linearise(system, cost, theta, xs[1:], times[1:], controls, second_order)
-
+    step = step_map(system, cost, theta, dt)
     x_f, t_f = xs[-1], times[-1]
+    F, dj = jax.vmap(jax.jacfwd(step))(xs[:-1], times[:-1], controls)  # (N,n,n), (N,n)
+
     rho_f = jax.grad(cost.terminal_cost)(x_f, t_f)
-    omega_f = jax.hessian(cost.terminal_cost)(x_f, t_f) if second_order else None
 
-    def field(y, lin: Linearisation):
-        rho, omega = y
-        rho_dot = -lin.dl - lin.A.T @ rho
-        if not second_order:
-            return rho_dot, None
-        omega_dot = (
-            -lin.A.T @ omega
-            - omega @ lin.A
-            - lin.d2l
-            - jnp.einsum("i,ijk->jk", rho, lin.d2f)
-        )
-        return rho_dot, omega_dot
+    def rho_body(rho_next, k):
+        rho = dj[k] + F[k].T @ rho_next
+        return rho, rho
 
-    def axpy(y, a, k):
-        return jax.tree_util.tree_map(lambda yy, kk: yy + a * kk, y, k)
-
-    def take(lin: Linearisation, i):
-        return jax.tree_util.tree_map(lambda a: a[i], lin)
-
-    def body(y, k):
-        # one RK4 step backwards from t_{k+1} to t_k
-        k1 = field(y, take(end, k))
-        k2 = field(axpy(y, -0.5 * dt, k1), take(half, k))
-        k3 = field(axpy(y, -0.5 * dt, k2), take(half, k))
-        k4 = field(axpy(y, -dt, k3), take(start, k))
-        incr = jax.tree_util.tree_map(lambda a, b, c, d: a + 2 * b + 2 * c + d, k1, k2, k3, k4)
-        y_new = axpy(y, -dt / 6.0, incr)
-        return y_new, y_new
-
-    steps = xs.shape[0] - 1
-    y_f = (rho_f, omega_f)
-    _, ys = jax.lax.scan(body, y_f, jnp.arange(steps - 1, -1, -1))
-    rho = jnp.concatenate([ys[0][::-1], rho_f[None]], axis=0)
+    _, rho = jax.lax.scan(rho_body, rho_f, jnp.arange(F.shape[0]), reverse=True)
+    rho = jnp.concatenate([rho, rho_f[None]], axis=0)
     if not second_order:
         return rho, None
-    omega = jnp.concatenate([ys[1][::-1], omega_f[None]], axis=0)
-    omega = 0.5 * (omega + jnp.swapaxes(omega, 1, 2))
-    return rho, omega
+
+    def curvature(x, t, u, rho_next):
+        def scalar(xx):
+            x_next, j = step(xx, t, u)
+            return j + rho_next @ x_next
+
+        return jax.hessian(scalar)(x)
+
+    T = jax.vmap(curvature)(xs[:-1], times[:-1], controls, rho[1:])
+    omega_f = jax.hessian(cost.terminal_cost)(x_f, t_f)
+
+    def omega_body(omega_next, k):
+        omega = T[k] + F[k].T @ omega_next @ F[k]
+        return omega, omega
+
+    _, omega = jax.lax.scan(omega_body, omega_f, jnp.arange(F.shape[0]), reverse=True)
+    omega = jnp.concatenate([omega, omega_f[None]], axis=0)
+    return rho, 0.5 * (omega + jnp.swapaxes(omega, 1, 2))

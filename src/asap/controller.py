@@ -80,6 +80,8 @@ class Plan(NamedTuple):
     candidate_values: ``(K, m)`` the saturated action value for each duration.
     predicted_cost_changes: ``(K,)`` the local model's cost change for each.
     simulated_cost_changes: ``(K,)`` the simulated cost change for each.
+    candidates_tried: ``(K,)`` which durations were simulated: the search stops at
+        the first (longest) that improves the cost; the others read 0.
     accepted: whether some duration improved the simulated cost.
     duration: the chosen lambda (0 when nothing was accepted).
     value: the chosen action value (``u1(tau)`` when nothing was accepted).
@@ -105,6 +107,7 @@ class Plan(NamedTuple):
     candidate_values: jax.Array
     predicted_cost_changes: jax.Array
     simulated_cost_changes: jax.Array
+    candidates_tried: jax.Array
     accepted: jax.Array
     duration: jax.Array
     value: jax.Array
@@ -370,10 +373,34 @@ class SAC:
                 predicted = predicted + 0.5 * lam**2 * d2
             return u, predicted, J - J0
 
-        values, predicted, simulated = jax.vmap(candidate)(steps, lams)
-        improves = simulated < -1e-12 * (1.0 + jnp.abs(J0))
-        accepted = jnp.any(improves)
-        j = jnp.argmax(improves)
+        # longest first; stop at the first that improves (most cycles need one rollout)
+        K = len(s.duration_steps)
+        threshold = -1e-12 * (1.0 + jnp.abs(J0))
+
+        def search(carry):
+            i, _, values, predicted, simulated, tried = carry
+            u, pred, sim = candidate(steps[i], lams[i])
+            return (
+                i + 1,
+                sim < threshold,
+                values.at[i].set(u),
+                predicted.at[i].set(pred),
+                simulated.at[i].set(sim),
+                tried.at[i].set(True),
+            )
+
+        carry0 = (
+            jnp.asarray(0),
+            jnp.asarray(False),
+            jnp.zeros((K, system.n_inputs)),
+            jnp.zeros(K),
+            jnp.zeros(K),
+            jnp.zeros(K, dtype=bool),
+        )
+        n_tried, accepted, values, predicted, simulated, tried = jax.lax.while_loop(
+            lambda c: (c[0] < K) & ~c[1], search, carry0
+        )
+        j = n_tried - 1
         controls = jnp.where(accepted, needle(steps[j], values[j]), nominal_controls)
         return Plan(
             times=times,
@@ -392,6 +419,7 @@ class SAC:
             candidate_values=values,
             predicted_cost_changes=predicted,
             simulated_cost_changes=simulated,
+            candidates_tried=tried,
             accepted=accepted,
             duration=jnp.where(accepted, lams[j], 0.0),
             value=jnp.where(accepted, values[j], u1[k_tau]),

@@ -47,12 +47,3 @@ def integrate_final(
 
     y, _ = jax.lax.scan(body, y0, jnp.arange(steps))
     return y
-
-
-def hermite_midpoints(x_start, x_end, f_start, f_end, dt) -> jax.Array:
-    """States halfway through steps from the cubic Hermite interpolant.
-
-    With the states and time derivatives at both ends of a step this is
-    fourth-order accurate, as RK4 needs for the backward adjoint integration.
-    """
-    return 0.5 * (x_start + x_end) + (dt / 8.0) * (f_start - f_end)

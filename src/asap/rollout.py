@@ -5,8 +5,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from asap.adjoint import step_map
 from asap.cost import Cost
-from asap.integrators import rk4_step
 from asap.system import System
 
 
@@ -25,19 +25,12 @@ def rollout(
     Returns ``(states (N + 1, n), cost J)`` with ``J`` the running-cost integral plus
     the terminal cost at ``t0 + N dt``, eq. (3).
     """
+    step = step_map(system, cost, theta, dt)
 
     def body(carry, k):
         x, j = carry
-        u = controls[k]
-
-        def field(y, t):
-            xx = y[:-1]
-            return jnp.concatenate(
-                [system.f(xx, u, theta), cost.running_cost(xx, t)[None]]
-            )
-
-        y = rk4_step(field, jnp.concatenate([x, j[None]]), t0 + k * dt, dt)
-        return (y[:-1], y[-1]), y[:-1]
+        x_next, dj = step(x, t0 + k * dt, controls[k])
+        return (x_next, j + dj), x_next
 
     steps = controls.shape[0]
     (x_f, j), xs = jax.lax.scan(body, (x0, jnp.zeros((), x0.dtype)), jnp.arange(steps))
