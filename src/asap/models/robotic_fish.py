@@ -86,21 +86,55 @@ LUMPED_MEANING = {
 }
 
 # ---------------------------------------------------------------------------- defaults
-#: Lumped parameters (36)-(38) identified from the real runs; see FISH_PARAMS_PROVENANCE.
+#: Lumped parameters (36)-(38) identified from the real runs (``omega_a`` factored out;
+#: recorded at ``omega_a = 2 pi``); see :data:`FISH_PARAMS_PROVENANCE`.
 FISH_LUMPED_PARAMS: dict[str, float] = {
-    "theta11": 1.0,
-    "theta12": 1.0,
-    "theta13": 0.0,
-    "theta14": 0.01,
-    "theta21": 1.0,
-    "theta22": 1.0,
-    "theta23": 0.0,
-    "theta24": 0.03,
-    "theta31": 0.0,
-    "theta32": 1.0,
-    "theta33": 0.1,
+    "theta11": 1.9989555082546515,
+    "theta12": 0.5229712620165677,
+    "theta13": 19.871353612254488,
+    "theta14": 0.0013148218899291244,
+    "theta21": 0.500261259377969,
+    "theta22": 0.261622262154894,
+    "theta23": 9.940868383611383,
+    "theta24": 0.0019732633635409953,
+    "theta31": -167.78882226099475,
+    "theta32": 10.048387361275976,
+    "theta33": 0.10865879756778418,
 }
-FISH_PARAMS_PROVENANCE = "placeholder: replaced by the identification"
+#: The same fit as physical combinations, ``m1`` the unit of mass (see
+#: :func:`lumped_from_reduced`): masses and inertia up to one common scale.
+FISH_REDUCED_PARAMS: dict[str, float] = {
+    "m2/m1": 1.9989555082546517,
+    "c1/m1": 0.5229712620165677,
+    "c2/m1": 19.871353612254488,
+    "KfmL2/m1": 0.015777862679149494,
+    "m1/J3": 167.9642595436016,
+    "c4/m1": 0.05982455665615893,
+    "KmmL2c/m1": 0.002587664729699894,
+}
+FISH_PARAMS_PROVENANCE = """\
+Identified 2026-12-13 from the 54 open-loop runs (27 folders Amp{15,20,30}Bias{-50..50},
+1 Hz flapping) of the MSU tail-actuated robotic fish, repository
+giorgosmamakoukas/dataDrivenControlOfRoboticFish, folder trainingData, commit c839619
+(copied to shared/data/robotic-fish), with
+
+    asap.identification.identify_fish("shared/data/robotic-fish", out_dir=OUT)
+    (CLI: asap identify fish --data shared/data/robotic-fish --out OUT)
+
+structure "paper": (33)-(35), all lumps from one physical set (lumped_from_reduced),
+batch filtered-regressor LS start, output-error refinement (RK4 at the 30 Hz sample
+step, smoothed initial states, Levenberg-Marquardt), 48 s on the 2-core CPU machine for
+the three structures and 27 folds. Figures (NRMSE of v1, v2, omega; pooled; low-passed =
+against the measurement low-passed at 0.7 Hz, over its std):
+    fit              raw 0.404 0.754 0.927   low-passed 0.213 0.362 0.290
+    leave-one-folder-out held-out
+                     raw 0.409 0.760 0.928   low-passed 0.225 0.384 0.306
+    constant per run raw 0.604 0.744 0.929   low-passed 0.523 0.310 0.267 (an oracle)
+The tail-beat wobble alone bounds the raw figures from below at about 0.36, 0.71, 0.92.
+Physically: m2 = 2.0 m1 (sway added mass), J3 / m1 = 0.006 m^2 (radius of gyration
+7.7 cm). The Munk moment theta31 < 0 with no linear yaw damping makes straight
+swimming a weak saddle (the quadratic damping bounds the drift): a property of the data
+under (35), also found by the first fit of the data's README."""
 
 
 # ---------------------------------------------------------------------------- physics
@@ -201,6 +235,36 @@ def _speed_and_sideslip(v1: jax.Array, v2: jax.Array) -> tuple[jax.Array, jax.Ar
     return speed, beta
 
 
+def fish_velocity_field(
+    v: jax.Array, w: jax.Array, theta: jax.Array, omega_a: float
+) -> jax.Array:
+    """``(v1, v2, omega)dot`` of (33)-(35): the velocity subsystem, free of the pose.
+
+    Parameters
+    ----------
+    v:
+        ``(v1, v2, omega)``.
+    w:
+        Virtual inputs ``(w1, w2)``, see :func:`virtual_inputs`.
+    theta:
+        The eleven lumps ``theta11 .. theta33`` in the order of :data:`LUMPED_NAMES`.
+    omega_a:
+        Flapping frequency (rad/s).
+    """
+    v1, v2, omega = v[0], v[1], v[2]
+    t11, t12, t13, t14, t21, t22, t23, t24, t31, t32, t33 = (theta[i] for i in range(11))
+    speed, beta = _speed_and_sideslip(v1, v2)
+    wa2 = omega_a * omega_a
+    return jnp.stack(
+        [
+            t11 * v2 * omega - t12 * v1 * speed + t13 * v2 * speed * beta + t14 * wa2 * w[0],
+            -t21 * v1 * omega - t22 * v2 * speed - t23 * v1 * speed * beta + t24 * wa2 * w[1],
+            # omega |omega| is omega^2 sgn(omega) of (35), C1 with finite derivatives at 0
+            t31 * v1 * v2 - t32 * omega * jnp.abs(omega) - t33 * wa2 * w[1],
+        ]
+    )
+
+
 def fish_dynamics(x: jax.Array, w: jax.Array, theta: jax.Array, omega_a: float) -> jax.Array:
     """The vector field (30)-(35) in the lumped parameters and virtual inputs.
 
@@ -215,22 +279,10 @@ def fish_dynamics(x: jax.Array, w: jax.Array, theta: jax.Array, omega_a: float) 
     omega_a:
         Flapping frequency (rad/s).
     """
-    _, _, psi, v1, v2, omega = (x[i] for i in range(6))
-    t11, t12, t13, t14, t21, t22, t23, t24, t31, t32, t33 = (theta[i] for i in range(11))
-    speed, beta = _speed_and_sideslip(v1, v2)
-    wa2 = omega_a * omega_a
+    psi, v1, v2, omega = x[2], x[3], x[4], x[5]
     cos, sin = jnp.cos(psi), jnp.sin(psi)
-    return jnp.stack(
-        [
-            v1 * cos - v2 * sin,
-            v1 * sin + v2 * cos,
-            omega,
-            t11 * v2 * omega - t12 * v1 * speed + t13 * v2 * speed * beta + t14 * wa2 * w[0],
-            -t21 * v1 * omega - t22 * v2 * speed - t23 * v1 * speed * beta + t24 * wa2 * w[1],
-            # omega |omega| is omega^2 sgn(omega) of (35), C1 with finite derivatives at 0
-            t31 * v1 * v2 - t32 * omega * jnp.abs(omega) - t33 * wa2 * w[1],
-        ]
-    )
+    pose_dot = jnp.stack([v1 * cos - v2 * sin, v1 * sin + v2 * cos, omega])
+    return jnp.concatenate([pose_dot, fish_velocity_field(x[3:6], w, theta, omega_a)])
 
 
 # ---------------------------------------------------------------------------- inputs
