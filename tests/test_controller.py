@@ -14,7 +14,7 @@ from asap.insertion import (
     second_order_action,
 )
 from asap.models import cart_pendulum
-from asap.rollout import rollout, rollout_cost
+from asap.rollout import rollout_cost
 
 HORIZON = 1.0
 TS = 0.01

@@ -32,7 +32,6 @@ the cart-pendulum up).
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
@@ -503,22 +502,3 @@ class SAC:
             self._state = self.init_state()
         theta = jnp.asarray(as_vector("theta", theta, self.system.n_params))
         self._state = self._state._replace(theta=theta)
-
-    def time_cycle(self, t: float, x, repeats: int = 200) -> dict[str, float]:
-        """Compile, then time ``repeats`` cycles from ``(t, x)``: median and p95 in ms."""
-        t, x = self._check_point(t, x)
-        state = self.init_state()
-        start = time.perf_counter()
-        jax.block_until_ready(self._cycle(state, t, x))
-        compile_s = time.perf_counter() - start
-        samples = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            jax.block_until_ready(self._cycle(state, t, x))
-            samples.append(time.perf_counter() - start)
-        ms = np.asarray(samples) * 1e3
-        return {
-            "median_ms": float(np.median(ms)),
-            "p95_ms": float(np.percentile(ms, 95)),
-            "compile_s": compile_s,
-        }

@@ -1,0 +1,1 @@
+"""Reproducible studies: each a function plus a ``asap reproduce`` entry, one results format."""

@@ -1,0 +1,32 @@
+"""The adaptive loop of Fig. 2 on the cart-pendulum with an unknown length and cart damping."""
+
+import numpy as np
+import pytest
+
+import asap
+from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
+from asap.models import cart_pendulum
+from asap.studies.cart_pendulum import HORIZON, R, START, TS, swing_up_cost, swing_up_metrics
+
+
+@pytest.mark.parametrize("length_error, damping_error", [(-0.5, 0.5), (0.5, -0.5)])
+def test_adaptive_swing_up_succeeds_where_non_adaptive_is_worse(length_error, damping_error):
+    # g/l and 1/l both scale with 1/l; the model is 50 % off in each lumped parameter
+    plant = cart_pendulum(length=1.0, cart_damping=0.5)
+    truth = plant.params
+    theta0 = truth * np.array([1 + length_error, 1 + length_error, 1 + damping_error])
+    model = plant.with_params(theta0)
+    sac = asap.SAC(model, swing_up_cost(), HORIZON, TS, order=2, R=R)
+    lp = LinearParameterisation(model)
+    adaptive = asap.AdaptiveSAC(sac, OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e4), TS))
+
+    run_a = asap.simulate(plant, adaptive, START, 10.0, engine="scan", theta=theta0)
+    run_n = asap.simulate(plant, sac, START, 10.0, engine="scan", theta=theta0)
+    m_a, m_n = swing_up_metrics(run_a, 2), swing_up_metrics(run_n, 2)
+
+    assert m_a["upright_last_2s"] and not m_a["diverged"]
+    np.testing.assert_allclose(run_a.info["theta"][-1], truth, rtol=1e-2, atol=1e-2)
+    # the estimates were used: the first cycles predict with theta0, the last with ~truth
+    np.testing.assert_allclose(run_a.info["theta"][0], theta0, rtol=0.3)
+    assert m_n["tracking_cost"] > 1.5 * m_a["tracking_cost"]
+    assert np.all(np.isfinite(run_a.info["excitation"]))
