@@ -17,7 +17,7 @@ import asap
 from asap.benchmark import time_cycle
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum
-from asap.studies.cart_pendulum import HORIZON, R, TS, swing_up_cost
+from asap.studies.cart_pendulum import HORIZON, TS, R, swing_up_cost
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ import pytest
 import asap
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum
-from asap.studies.cart_pendulum import HORIZON, R, START, TS, swing_up_cost, swing_up_metrics
+from asap.studies.cart_pendulum import HORIZON, START, TS, R, swing_up_cost, swing_up_metrics
 
 
 @pytest.mark.parametrize("length_error, damping_error", [(-0.5, 0.5), (0.5, -0.5)])

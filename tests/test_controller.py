@@ -175,7 +175,8 @@ def test_closed_form_10_minimises_the_local_model(case):
     R = jnp.asarray(controller.R)
     rng = np.random.default_rng(0)
     for k in (0, 20, 60):
-        t, x, rho, omega = plan.times[k], plan.nominal_states[k], plan.adjoint[k], plan.second_adjoint[k]
+        t, x = plan.times[k], plan.nominal_states[k]
+        rho, omega = plan.adjoint[k], plan.second_adjoint[k]
         gamma, delta = quadratic_model(system, cost, theta, t, x, u1, rho, omega)
         h = system.input_matrix(x, theta)
         for lam in (0.01, 0.08):
@@ -197,7 +198,8 @@ def test_closed_form_gamma_delta_agree_with_the_papers_expression(case):
     theta = jnp.asarray(system.params)
     u1 = jnp.asarray(spec["nominal"], dtype=float)
     for k in (0, 40):
-        t, x, rho, omega = plan.times[k], plan.nominal_states[k], plan.adjoint[k], plan.second_adjoint[k]
+        t, x = plan.times[k], plan.nominal_states[k]
+        rho, omega = plan.adjoint[k], plan.second_adjoint[k]
         h = system.input_matrix(x, theta)
         g = system.drift(x, theta)
         dh = jax.jacfwd(lambda xx: system.input_matrix(xx, theta))(x)  # (n, m, n)
@@ -208,7 +210,8 @@ def test_closed_form_gamma_delta_agree_with_the_papers_expression(case):
         gamma_paper = h.T @ sym @ h + h.T @ S.T + S @ h
         delta_paper = (h.T @ sym @ h + 2 * h.T @ S.T) @ u1 + (dg @ h).T @ rho - S @ g + h.T @ dl
         gamma, delta = quadratic_model(system, cost, theta, t, x, u1, rho, omega)
-        np.testing.assert_allclose(gamma, 0.5 * (gamma_paper + gamma_paper.T), rtol=1e-10, atol=1e-9)
+        gamma_sym = 0.5 * (gamma_paper + gamma_paper.T)
+        np.testing.assert_allclose(gamma, gamma_sym, rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(delta, delta_paper, rtol=1e-10, atol=1e-9)
 
 
