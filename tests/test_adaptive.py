@@ -30,3 +30,22 @@ def test_adaptive_swing_up_succeeds_where_non_adaptive_is_worse(length_error, da
     np.testing.assert_allclose(run_a.info["theta"][0], theta0, rtol=0.3)
     assert m_n["tracking_cost"] > 1.5 * m_a["tracking_cost"]
     assert np.all(np.isfinite(run_a.info["excitation"]))
+
+
+def test_three_variants_side_by_side(coupled_system, coupled_cost):
+    """simulate_variants: adaptive, non-adaptive and oracle on one plant, with errors."""
+    plant = coupled_system
+    truth = plant.params
+    theta0 = truth * 1.5
+    sac = asap.SAC(plant.with_params(theta0), coupled_cost, 0.5, 0.05)
+    lp = LinearParameterisation(plant)
+    adaptive = asap.AdaptiveSAC(sac, OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e4), 0.05))
+    runs = asap.simulate_variants(plant, adaptive, [0.4, -0.3, 0.6], 4.0, theta0, engine="scan")
+    assert set(runs) == {"adaptive", "non-adaptive", "oracle"}
+    np.testing.assert_allclose(runs["non-adaptive"].info["param_error"], 0.5)
+    np.testing.assert_allclose(runs["oracle"].info["param_error"], 0.0)
+    err = np.abs(runs["adaptive"].info["param_error"])
+    assert err[0].max() == pytest.approx(0.5) and err[-1].max() < 0.05
+    a = runs["adaptive"].info
+    assert a["prediction_error"].shape[0] == a["excitation"].shape[0] == 80
+    assert runs["adaptive"].meta["variant"] == "adaptive"

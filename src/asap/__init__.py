@@ -10,7 +10,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from asap.adaptive import AdaptiveSAC  # noqa: E402
+from asap.adaptive import AdaptiveSAC, simulate_variants  # noqa: E402
 from asap.controller import SAC, Plan  # noqa: E402
 from asap.cost import Cost, QuadraticTrackingCost  # noqa: E402
 from asap.simulation import SimulationResult, simulate, simulate_batch  # noqa: E402
@@ -27,5 +27,6 @@ __all__ = [
     "System",
     "simulate",
     "simulate_batch",
+    "simulate_variants",
 ]
 __version__ = "0.1.0"

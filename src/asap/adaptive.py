@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap._validation import as_vector
-from asap.controller import SAC, ControllerState, CycleInfo
+from asap.controller import SAC, ControllerState
 from asap.estimation import OnlineEstimator, OnlineState
 
 
@@ -134,4 +134,53 @@ class AdaptiveSAC:
         self._state = self.init_state(theta)
 
 
-__all__ = ["AdaptiveCycleInfo", "AdaptiveSAC", "AdaptiveState", "CycleInfo"]
+
+
+VARIANTS = ("adaptive", "non-adaptive", "oracle")
+
+
+def simulate_variants(
+    plant,
+    adaptive: AdaptiveSAC,
+    x0,
+    t_final: float,
+    theta0,
+    **simulate_kwargs,
+) -> dict:
+    """Run the paper's three variants side by side on the same plant.
+
+    * ``"adaptive"``: estimates updated online from ``theta0`` (Fig. 2);
+    * ``"non-adaptive"``: ``theta0`` kept throughout (the paper's "n-adap");
+    * ``"oracle"``: the plant's true parameters.
+
+    Returns ``{variant: SimulationResult}``. Each result's ``info`` holds ``theta``
+    (the parameters used each cycle, ``(K, p)``) and ``param_error``, the relative
+    error ``(theta - theta*) / |theta*|`` against the plant's parameters (absolute where
+    a true value is 0); the adaptive run also holds ``prediction_error`` and
+    ``excitation`` (see :class:`AdaptiveCycleInfo`).
+    """
+    from asap.simulation import simulate
+
+    theta0 = as_vector("theta0", theta0, adaptive.system.n_params)
+    truth = np.asarray(plant.params)
+    runs = {
+        "adaptive": simulate(plant, adaptive, x0, t_final, theta=theta0, **simulate_kwargs),
+        "non-adaptive": simulate(
+            plant, adaptive.controller, x0, t_final, theta=theta0, **simulate_kwargs
+        ),
+        "oracle": simulate(
+            plant, adaptive.controller, x0, t_final, theta=truth, **simulate_kwargs
+        ),
+    }
+    scale = np.where(truth != 0, np.abs(truth), 1.0)
+    for variant, result in runs.items():
+        K = result.control.shape[0]
+        if "theta" not in result.info:
+            fixed = theta0 if variant == "non-adaptive" else truth
+            result.info["theta"] = np.broadcast_to(fixed, (K, truth.size)).copy()
+        result.info["param_error"] = (result.info["theta"] - truth) / scale
+        result.meta["variant"] = variant
+    return runs
+
+
+__all__ = ["VARIANTS", "AdaptiveCycleInfo", "AdaptiveSAC", "AdaptiveState", "simulate_variants"]
