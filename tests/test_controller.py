@@ -37,7 +37,7 @@ CASES = {
 }
 
 
-@pytest.fixture(params=sorted(CASES))
+@pytest.fixture(params=sorted(CASES), scope="module")
 def case(request, coupled_system, coupled_cost):
     name = request.param
     if name == "coupled":
@@ -151,10 +151,9 @@ def test_adjoints_are_gradient_and_hessian_of_cost_to_go(case):
             return rollout_cost(system, cost, theta, t_k, x, controls, fine)
 
         x_k = plan.nominal_states[k]
-        np.testing.assert_allclose(plan.adjoint[k], jax.grad(V)(x_k), rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(
-            plan.second_adjoint[k], jax.hessian(V)(x_k), rtol=1e-4, atol=1e-5
-        )
+        grad, hess = jax.jit(lambda x, V=V: (jax.grad(V)(x), jax.hessian(V)(x)))(x_k)
+        np.testing.assert_allclose(plan.adjoint[k], grad, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(plan.second_adjoint[k], hess, rtol=1e-4, atol=1e-5)
 
 
 def local_model(system, cost, theta, t, x, u1, rho, omega, R, lam):
@@ -174,22 +173,30 @@ def test_closed_form_10_minimises_the_local_model(case):
     u1 = jnp.asarray(spec["nominal"], dtype=float)
     R = jnp.asarray(controller.R)
     rng = np.random.default_rng(0)
+    model = jax.jit(
+        lambda t, x, rho, omega: quadratic_model(system, cost, theta, t, x, u1, rho, omega)
+    )
+
+    def q_raw(u, t, x, rho, omega, lam):
+        return local_model(system, cost, theta, t, x, u1, rho, omega, R, lam)(u)
+
+    q, q_grad = jax.jit(q_raw), jax.jit(jax.grad(q_raw))
     for k in (0, 20, 60):
         t, x = plan.times[k], plan.nominal_states[k]
         rho, omega = plan.adjoint[k], plan.second_adjoint[k]
-        gamma, delta = quadratic_model(system, cost, theta, t, x, u1, rho, omega)
+        gamma, delta = model(t, x, rho, omega)
         h = system.input_matrix(x, theta)
         for lam in (0.01, 0.08):
             u, regularised = second_order_action(gamma, delta, h.T @ rho, R, lam)
-            q = local_model(system, cost, theta, t, x, u1, rho, omega, R, lam)
             M = 0.5 * lam**2 * gamma + R
             assert not bool(regularised)
             assert np.linalg.eigvalsh(np.asarray(M)).min() > 0
-            grad = jax.grad(q)(u)
-            assert np.linalg.norm(grad) <= 1e-9 * (1 + np.linalg.norm(jax.grad(q)(u1 * 0)))
+            args = (t, x, rho, omega, lam)
+            grad = q_grad(u, *args)
+            assert np.linalg.norm(grad) <= 1e-9 * (1 + np.linalg.norm(q_grad(u1 * 0, *args)))
             for _ in range(5):
                 d = rng.standard_normal(system.n_inputs) * 0.1
-                assert float(q(u + d)) > float(q(u))
+                assert float(q(u + d, *args)) > float(q(u, *args))
 
 
 def test_closed_form_gamma_delta_agree_with_the_papers_expression(case):
