@@ -2,5 +2,15 @@
 
 from asap.models.cart_pendulum import cart_pendulum
 from asap.models.glider import GliderParameters, glider, glider_physical, lumped_parameters
+from asap.models.robotic_fish import physical_inputs, robotic_fish, virtual_inputs
 
-__all__ = ["GliderParameters", "cart_pendulum", "glider", "glider_physical", "lumped_parameters"]
+__all__ = [
+    "GliderParameters",
+    "cart_pendulum",
+    "glider",
+    "glider_physical",
+    "lumped_parameters",
+    "physical_inputs",
+    "robotic_fish",
+    "virtual_inputs",
+]

@@ -89,28 +89,28 @@ LUMPED_MEANING = {
 #: Lumped parameters (36)-(38) identified from the real runs (``omega_a`` factored out;
 #: recorded at ``omega_a = 2 pi``); see :data:`FISH_PARAMS_PROVENANCE`.
 FISH_LUMPED_PARAMS: dict[str, float] = {
-    "theta11": 1.9989555082546515,
-    "theta12": 0.5229712620165677,
-    "theta13": 19.871353612254488,
-    "theta14": 0.0013148218899291244,
-    "theta21": 0.500261259377969,
-    "theta22": 0.261622262154894,
-    "theta23": 9.940868383611383,
-    "theta24": 0.0019732633635409953,
-    "theta31": -167.78882226099475,
-    "theta32": 10.048387361275976,
-    "theta33": 0.10865879756778418,
+    "theta11": 1.9989552938142128,
+    "theta12": 0.5229711265345229,
+    "theta13": 19.871355672535667,
+    "theta14": 0.0013148218065716626,
+    "theta21": 0.5002613130441236,
+    "theta22": 0.261622222444325,
+    "theta23": 9.940870480709487,
+    "theta24": 0.00197326345012376,
+    "theta31": -167.78847180959812,
+    "theta32": 10.04835388041303,
+    "theta33": 0.10865843363272322,
 }
-#: The same fit as physical combinations, ``m1`` the unit of mass (see
-#: :func:`lumped_from_reduced`): masses and inertia up to one common scale.
+#: The same fit as physical combinations, ``m1`` the unit of mass and ``J3`` of inertia
+#: (see :func:`lumped_from_reduced`).
 FISH_REDUCED_PARAMS: dict[str, float] = {
-    "m2/m1": 1.9989555082546517,
-    "c1/m1": 0.5229712620165677,
-    "c2/m1": 19.871353612254488,
-    "KfmL2/m1": 0.015777862679149494,
-    "m1/J3": 167.9642595436016,
-    "c4/m1": 0.05982455665615893,
-    "KmmL2c/m1": 0.002587664729699894,
+    "m2/m1": 1.9989552938142128,
+    "c1/m1": 0.5229711265345229,
+    "c2/m1": 19.871355672535667,
+    "KfmL2/m1": 0.01577786167885995,
+    "m1/J3": 167.96394478170077,
+    "c4/J3": 10.04835388041303,
+    "KmmL2c/J3": 0.4346337345308929,
 }
 FISH_PARAMS_PROVENANCE = """\
 Identified 2026-12-13 from the 54 open-loop runs (27 folders Amp{15,20,30}Bias{-50..50},
@@ -121,20 +121,25 @@ giorgosmamakoukas/dataDrivenControlOfRoboticFish, folder trainingData, commit c8
     asap.identification.identify_fish("shared/data/robotic-fish", out_dir=OUT)
     (CLI: asap identify fish --data shared/data/robotic-fish --out OUT)
 
-structure "paper": (33)-(35), all lumps from one physical set (lumped_from_reduced),
-batch filtered-regressor LS start, output-error refinement (RK4 at the 30 Hz sample
-step, smoothed initial states, Levenberg-Marquardt), 48 s on the 2-core CPU machine for
-the three structures and 27 folds. Figures (NRMSE of v1, v2, omega; pooled; low-passed =
-against the measurement low-passed at 0.7 Hz, over its std):
-    fit              raw 0.404 0.754 0.927   low-passed 0.213 0.362 0.290
-    leave-one-folder-out held-out
-                     raw 0.409 0.760 0.928   low-passed 0.225 0.384 0.306
-    constant per run raw 0.604 0.744 0.929   low-passed 0.523 0.310 0.267 (an oracle)
+structure "paper": (33)-(35), all lumps from one physical set (lumped_from_reduced);
+filtered-regressor batch LS start, output-error Levenberg-Marquardt (RK4 at the 30 Hz
+sample step, initial states = the measurement low-passed at 0.7 Hz at t0); 71 s on the
+shared 2-core CPU machine (load about 4) for three structures with 27 folds each.
+NRMSE of v1, v2, omega, pooled over all samples (low-passed: against the measurement
+low-passed at 0.7 Hz, over its std):
+    fit                 raw 0.404 0.754 0.927   low-passed 0.213 0.362 0.290
+    leave-one-folder-out
+      held-out          raw 0.409 0.760 0.928   low-passed 0.225 0.384 0.306
+    constant per run    raw 0.604 0.744 0.929   low-passed 0.523 0.310 0.267 (an oracle)
 The tail-beat wobble alone bounds the raw figures from below at about 0.36, 0.71, 0.92.
-Physically: m2 = 2.0 m1 (sway added mass), J3 / m1 = 0.006 m^2 (radius of gyration
-7.7 cm). The Munk moment theta31 < 0 with no linear yaw damping makes straight
-swimming a weak saddle (the quadratic damping bounds the drift): a property of the data
-under (35), also found by the first fit of the data's README."""
+Across the 27 folds the free values move by -5..+7 % (c1/m1 and the yaw ones by -20..+26 %).
+On runs simulated with the real runs' noise the surge and sway lumps come back within
+about 20 % and steady turns within 25 %, but the yaw lumps' common scale (1/J3, the yaw
+time constant) is not identified: read theta31..theta33 as a plausible set, not a
+measurement. Physically: m2 = 2.0 m1 (sway added mass), J3 / m1 = 0.006 m^2 (radius
+of gyration 7.7 cm). The Munk moment theta31 < 0 with no linear yaw damping makes
+straight swimming a weak saddle (the quadratic damping bounds the drift): a property of
+the data under (35), also found by the first fit of the data's README."""
 
 
 # ---------------------------------------------------------------------------- physics
@@ -181,11 +186,14 @@ def lumped_from_physical(physical: Mapping[str, float]) -> dict[str, float]:
 def lumped_from_reduced(q: jax.Array) -> jax.Array:
     """The eleven lumps of the seven identifiable physical combinations ``q``.
 
-    Kinematic data fix the physical parameters only up to a common mass scale; with
-    ``m1`` as the unit they are ``q = (m2/m1, c1/m1, c2/m1, Kf m L^2/m1, m1/J3, c4/m1,
-    Km m L^2 c/m1)``. The sway lumps (34) then follow from the surge ones (33) and the
-    Munk moment from the mass ratio and ``J3``: this is the constrained set the
-    identification fits, so that near-collinear sway regressors cannot cancel.
+    Kinematic data fix the physical parameters only up to a common mass scale. With
+    ``m1`` as the unit of mass and ``J3`` as the unit of inertia they are ``q = (m2/m1,
+    c1/m1, c2/m1, Kf m L^2/m1, m1/J3, c4/J3, Km m L^2 c/J3)``. The sway lumps (34) then
+    follow from the surge ones (33) and the Munk moment ``t31 = (1 - m2/m1) m1/J3`` from
+    the mass ratio and ``J3 > 0``: this is the constrained set the identification fits,
+    so that near-collinear sway regressors cannot cancel. The yaw damping and moment
+    gain are per ``J3`` (they are ``t32`` and ``4 t33``), which keeps them from trading
+    off against ``m1/J3`` in a fit.
     """
     r21, c1, c2, thrust, inv_j3, c4, moment = (q[i] for i in range(7))
     return jnp.stack(
@@ -199,13 +207,13 @@ def lumped_from_reduced(q: jax.Array) -> jax.Array:
             c2 / r21,
             thrust / (4.0 * r21),
             (1.0 - r21) * inv_j3,
-            c4 * inv_j3,
-            moment * inv_j3 / 4.0,
+            c4,
+            moment / 4.0,
         ]
     )
 
 
-REDUCED_NAMES = ("m2/m1", "c1/m1", "c2/m1", "KfmL2/m1", "m1/J3", "c4/m1", "KmmL2c/m1")
+REDUCED_NAMES = ("m2/m1", "c1/m1", "c2/m1", "KfmL2/m1", "m1/J3", "c4/J3", "KmmL2c/J3")
 
 
 def reduced_from_lumped(theta: jax.Array) -> np.ndarray:
@@ -213,7 +221,7 @@ def reduced_from_lumped(theta: jax.Array) -> np.ndarray:
     t = np.asarray(theta, dtype=np.float64)
     r21 = t[0]
     inv_j3 = t[8] / (1.0 - r21) if abs(1.0 - r21) > 1e-12 else np.nan
-    return np.array([r21, t[1], t[2], 12.0 * t[3], inv_j3, t[9] / inv_j3, 4.0 * t[10] / inv_j3])
+    return np.array([r21, t[1], t[2], 12.0 * t[3], inv_j3, t[9], 4.0 * t[10]])
 
 
 # ---------------------------------------------------------------------------- dynamics
@@ -235,9 +243,7 @@ def _speed_and_sideslip(v1: jax.Array, v2: jax.Array) -> tuple[jax.Array, jax.Ar
     return speed, beta
 
 
-def fish_velocity_field(
-    v: jax.Array, w: jax.Array, theta: jax.Array, omega_a: float
-) -> jax.Array:
+def fish_velocity_field(v: jax.Array, w: jax.Array, theta: jax.Array, omega_a: float) -> jax.Array:
     """``(v1, v2, omega)dot`` of (33)-(35): the velocity subsystem, free of the pose.
 
     Parameters
