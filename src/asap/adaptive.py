@@ -95,12 +95,10 @@ class AdaptiveSAC:
         theta = self.system.params if theta is None else as_vector(
             "theta", theta, self.system.n_params
         )
-        state = AdaptiveState(
+        return AdaptiveState(
             controller=self.controller.init_state(theta),
             estimator=self.estimator.init(jnp.asarray(theta)),
         )
-        # strongly typed leaves: a cycle fed its own output must not compile again
-        return jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=jnp.asarray(a).dtype), state)
 
     def cycle(self, state: AdaptiveState, t, x):
         """Estimate from ``x``, then run one SAC cycle with the new estimate (pure)."""

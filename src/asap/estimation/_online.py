@@ -181,7 +181,7 @@ class OnlineEstimator:
             for est, g in zip(self._estimators, lp.groups, strict=True)
         )
         info = tuple(jnp.zeros((len(g.params),) * 2) for g in lp.groups)
-        nan = jnp.full(lp.n_rows, jnp.nan)
+        nan = jnp.full(lp.n_rows, jnp.nan, dtype=jnp.float64)
         return OnlineState(
             rls=rls,
             filters=self._filter.init(),
@@ -203,7 +203,7 @@ class OnlineEstimator:
         """
         lp = self.parameterisation
         filters, z, phi_f, valid = self._filter.step(state.filters, x, u_prev, state.base)
-        new_rls, new_info, eps = [], [], jnp.full(lp.n_rows, jnp.nan)
+        new_rls, new_info, eps = [], [], jnp.full(lp.n_rows, jnp.nan, dtype=jnp.float64)
         bad_update = jnp.asarray(False)
         w = float(np.exp(-self.ts / self.excitation_window))
         for est, g, old, info in zip(
