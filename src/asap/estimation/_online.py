@@ -192,7 +192,7 @@ class OnlineEstimator:
             excitation=jnp.zeros(len(lp.groups)),
             updated=jnp.asarray(False),
             skipped=jnp.asarray(False),
-            count=jnp.asarray(0),
+            count=jnp.asarray(0, dtype=jnp.int64),
         )
 
     def update(self, state: OnlineState, x: jax.Array, u_prev: jax.Array) -> OnlineState:

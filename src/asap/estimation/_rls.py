@@ -139,7 +139,7 @@ class _RLSBase:
             P=jnp.asarray(self.p0),
             eps=jnp.zeros(int(n_obs)),
             skipped=jnp.asarray(False),
-            count=jnp.asarray(0),
+            count=jnp.asarray(0, dtype=jnp.int64),
         )
 
     def normalising_signal(self, phi: jax.Array) -> jax.Array:
