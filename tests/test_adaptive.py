@@ -49,3 +49,18 @@ def test_three_variants_side_by_side(coupled_system, coupled_cost):
     a = runs["adaptive"].info
     assert a["prediction_error"].shape[0] == a["excitation"].shape[0] == 80
     assert runs["adaptive"].meta["variant"] == "adaptive"
+
+
+def test_cycle_state_keeps_its_types(coupled_system, coupled_cost):
+    """A cycle fed its own output state must hit the same compiled program."""
+    import jax
+    import jax.numpy as jnp
+
+    sac = asap.SAC(coupled_system, coupled_cost, 0.5, 0.05)
+    lp = LinearParameterisation(coupled_system)
+    adaptive = asap.AdaptiveSAC(sac, OnlineEstimator(lp, DiscreteRLS(lp.n_unknown), 0.05))
+    for controller in (sac, adaptive):
+        state = controller.init_state()
+        out = jax.eval_shape(controller.cycle, state, 0.0, jnp.zeros(3))[0]
+        for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(out)):
+            assert (a.dtype, a.shape, a.weak_type) == (b.dtype, b.shape, b.weak_type)
