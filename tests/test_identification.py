@@ -1,5 +1,6 @@
 """Identification of the robotic fish: recovery on simulated runs, bad data, real data."""
 
+import importlib
 import json
 import os
 from functools import partial
@@ -13,7 +14,9 @@ import pytest
 import asap  # noqa: F401  (enables float64)
 from asap import identification as ident
 from asap.integrators import integrate
-from asap.models import robotic_fish as rf
+
+# the module, not the factory function that asap.models re-exports under its name
+rf = importlib.import_module("asap.models.robotic_fish")
 
 DT = 1.0 / 30.0
 # tail-beat wobble of the real runs (std), see the data's README

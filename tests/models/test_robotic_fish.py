@@ -1,13 +1,17 @@
 """The robotic fish (30)-(35): lumped form, smoothness at rest, the virtual input maps."""
 
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import asap  # noqa: F401  (enables float64)
-from asap.models import robotic_fish as rf
 from asap.system import System
+
+# the module, not the factory function that asap.models re-exports under its name
+rf = importlib.import_module("asap.models.robotic_fish")
 
 PHYSICAL = {
     "m1": 0.8, "m2": 1.7, "J3": 0.004, "c1": 0.45, "c2": 12.0, "c4": 0.03,
