@@ -16,22 +16,13 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(markdown_summary(summary))
         print(f"results written to {args.out}")
         return 0
-    if args.study == "glider":
-        from asap.studies.glider import run_glider_study
+    from asap.studies.glider import run_glider_study
 
-        summary = run_glider_study(
-            args.out, quick=args.quick, seeds=args.seeds, orders=tuple(args.orders),
-            progress=not args.no_progress,
-        )
-    else:
-        from asap.studies.fish import run_fish_study
-
-        summary = run_fish_study(
-            args.out, quick=args.quick, seeds=args.seeds, orders=tuple(args.orders),
-            progress=not args.no_progress,
-        )
-    text = summary.get("markdown") if isinstance(summary, dict) else None
-    print(text if text else json.dumps(summary, indent=2, default=str)[:4000])
+    summary = run_glider_study(
+        args.out, quick=args.quick, seeds=args.seeds, orders=tuple(args.orders),
+        progress=not args.no_progress, rate_limits=args.rate_limits,
+    )
+    print(summary["markdown"])
     print(f"results written to {args.out}")
     return 0
 
@@ -54,12 +45,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     rep = sub.add_parser("reproduce", help="run one of the studies and write its results")
-    rep.add_argument("study", choices=["cart-pendulum", "glider", "fish"])
+    rep.add_argument("study", choices=["cart-pendulum", "glider"])
     rep.add_argument("--out", required=True, help="output folder")
     rep.add_argument("--quick", action="store_true", help="a short version (for CI)")
-    rep.add_argument("--seeds", type=int, default=10, help="mixed-sign seeds per zeta")
+    rep.add_argument(
+        "--seeds", type=int, default=None, help="mixed-sign seeds per zeta (default 10, quick 1)"
+    )
     rep.add_argument(
         "--orders", type=int, nargs="+", default=[2], choices=[1, 2], help="SAC orders"
+    )
+    rep.add_argument(
+        "--rate-limits", type=float, nargs="+", default=None, metavar="RATE",
+        help="glider: largest input rates (rp1 m/s, m0 kg/s) of slow actuators",
     )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)
