@@ -62,5 +62,6 @@ def test_cycle_state_keeps_its_types(coupled_system, coupled_cost):
     for controller in (sac, adaptive):
         state = controller.init_state()
         out = jax.eval_shape(controller.cycle, state, 0.0, jnp.zeros(3))[0]
-        for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(out)):
+        leaves = jax.tree_util.tree_leaves
+        for a, b in zip(leaves(state), leaves(out), strict=True):
             assert (a.dtype, a.shape, a.weak_type) == (b.dtype, b.shape, b.weak_type)

@@ -3,6 +3,11 @@
 The plant is integrated with RK4 on ``substeps`` steps per sampling period under a
 zero-order hold of the applied control, together with the running cost, so that the
 reported tracking cost is the integral of eq. (3)'s integrand along the true motion.
+
+Actuators can be made slow with ``rate_limits`` (a plant-side actuator model, see
+:func:`apply_rate_limits`): the control the plant receives then moves toward the
+commanded one by at most ``rate * ts`` per sample, and the controller is told where
+the actuator really is (see :func:`tell_applied_control`).
 """
 
 from __future__ import annotations
@@ -12,8 +17,11 @@ import json
 import math
 import os
 import tempfile
+import threading
 import time
-from collections.abc import Mapping
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
@@ -54,6 +62,76 @@ def plant_step(plant: System, cost: Cost, theta, t, x, u, ts: float, substeps: i
     y0 = jnp.concatenate([x, jnp.zeros(1)])
     y, _ = jax.lax.scan(body, y0, jnp.arange(substeps))
     return y[:-1], y[-1]
+
+
+def as_rate_limits(rate_limits, system: System) -> np.ndarray | None:
+    """Validate ``rate_limits``: ``None``, one rate per input, or a mapping by input name.
+
+    Rates are in input units per second, positive; ``inf`` leaves an input unlimited.
+    Returns ``None`` (no actuator model) or an ``(m,)`` float64 array.
+    """
+    if rate_limits is None:
+        return None
+    if isinstance(rate_limits, Mapping):
+        unknown = set(rate_limits) - set(system.input_names)
+        if unknown:
+            raise ValueError(
+                f"rate_limits names unknown inputs {sorted(unknown)}; the inputs are "
+                f"{system.input_names}"
+            )
+        rates = np.array(
+            [float(rate_limits.get(name, np.inf)) for name in system.input_names]
+        )
+    else:
+        rates = np.broadcast_to(
+            np.asarray(rate_limits, dtype=np.float64), (system.n_inputs,)
+        ).copy()
+    if np.any(np.isnan(rates)) or np.any(rates <= 0.0):
+        raise ValueError(f"rate_limits must be positive (inf for unlimited), got {rates}")
+    return rates
+
+
+def apply_rate_limits(u_actuator: jax.Array, u_command: jax.Array, step: jax.Array) -> jax.Array:
+    """The actuator after one sample: ``u_actuator`` moved toward ``u_command`` by at
+    most ``step = rate * ts`` per input (a slew-rate limit; the result is held over
+    the sample, like any control here). An infinite ``step`` passes the command
+    through exactly."""
+    moved = u_actuator + jnp.clip(u_command - u_actuator, -step, step)
+    return jnp.where(jnp.isinf(step), u_command, moved)
+
+
+def tell_applied_control(controller, state, u: jax.Array):
+    """Tell the controller which control the plant really received over the sample.
+
+    Uses ``controller.with_applied_control(state, u)`` where it exists; otherwise it
+    replaces the ``last_control`` field of a SAC state, or of the ``controller`` part of
+    an adaptive state. That field is the record of the input held over the last sample
+    that :class:`~asap.AdaptiveSAC`'s estimator regresses on: with a slow actuator the
+    commanded control never reached the plant, and an estimator fed with it would fit
+    the parameters to an input that did not act. SAC's planned control (and the
+    ``nominal="last"`` fill) keeps the commands, and its prediction still assumes an
+    actuator that follows them.
+    """
+    if hasattr(controller, "with_applied_control"):
+        return controller.with_applied_control(state, u)
+    fields = getattr(state, "_fields", ())
+    if "last_control" in fields:
+        return state._replace(last_control=u)
+    inner = getattr(state, "controller", None)
+    if "controller" in fields and "last_control" in getattr(inner, "_fields", ()):
+        return state._replace(controller=inner._replace(last_control=u))
+    return state
+
+
+def initial_actuator(controller, state, n_inputs: int) -> jax.Array:
+    """Where the actuator starts: the controller's initial control if it has one."""
+    fields = getattr(state, "_fields", ())
+    if "last_control" in fields:
+        return jnp.asarray(state.last_control)
+    inner = getattr(state, "controller", None)
+    if "last_control" in getattr(inner, "_fields", ()):
+        return jnp.asarray(inner.last_control)
+    return jnp.zeros(n_inputs)
 
 
 @dataclass
@@ -192,17 +270,36 @@ def _reference(cost: Cost, times: jax.Array, n: int) -> jax.Array:
     return jax.vmap(cost.reference)(times)
 
 
-def closed_loop(controller: Controller, plant: System, cost: Cost, plant_theta, substeps: int):
-    """The pure closed-loop map ``(controller_state, x0, t0, K) -> trajectory``.
+def closed_loop_steps(
+    controller: Controller,
+    plant: System,
+    cost: Cost,
+    plant_theta,
+    substeps: int,
+    rate_limits: np.ndarray | None = None,
+):
+    """The closed loop as a resumable map ``(carry, times) -> (carry, trajectory)``.
 
-    Returns a function ``run(state0, x0, times)`` (jittable, vmappable over runs).
+    ``carry = (controller_state, x, diverged, actuator)``: what one sample hands to the
+    next, so that a long run can be cut into chunks (e.g. for a progress bar) with the
+    same result. The trajectory is ``(xs, us, dcosts, infos, bads, commands)``: the
+    plant states after each sample, the controls the plant received, the running-cost
+    increments, the controller's per-cycle info, the divergence flags and the
+    controls the controller commanded (equal to ``us`` without ``rate_limits``).
+    Jittable and vmappable over runs.
     """
     ts = controller.ts
+    step = None if rate_limits is None else jnp.asarray(np.asarray(rate_limits) * ts)
 
-    def run(state0, x0, times):
+    def run(carry, times):
         def body(carry, t):
-            state, x, bad = carry
-            state_new, u, info = controller.cycle(state, t, x)
+            state, x, bad, actuator = carry
+            state_new, command, info = controller.cycle(state, t, x)
+            if step is None:
+                u = command
+            else:
+                u = apply_rate_limits(actuator, command, step)
+                state_new = tell_applied_control(controller, state_new, u)
             x_next, dcost = plant_step(plant, cost, plant_theta, t, x, u, ts, substeps)
             finite = jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u))
             bad_new = bad | ~finite
@@ -210,13 +307,44 @@ def closed_loop(controller: Controller, plant: System, cost: Cost, plant_theta, 
             x_next = jnp.where(bad_new, x, x_next)
             dcost = jnp.where(bad_new, 0.0, dcost)
             u = jnp.where(bad_new, jnp.zeros_like(u), u)
+            command = jnp.where(bad_new, jnp.zeros_like(command), command)
             state_new = jax.tree_util.tree_map(
                 lambda a, b: jnp.where(bad_new, a, b), state, state_new
             )
-            return (state_new, x_next, bad_new), (x_next, u, dcost, info, bad_new)
+            actuator_new = jnp.where(bad_new, actuator, u)
+            return (state_new, x_next, bad_new, actuator_new), (
+                x_next, u, dcost, info, bad_new, command,
+            )
 
-        carry0 = (state0, x0, jnp.asarray(False))
-        (_, _, bad), (xs, us, dcosts, infos, bads) = jax.lax.scan(body, carry0, times)
+        return jax.lax.scan(body, carry, times)
+
+    return run
+
+
+def initial_carry(controller: Controller, n_inputs: int, state0, x0):
+    """The carry of :func:`closed_loop_steps` at the start of a run."""
+    return (state0, x0, jnp.asarray(False), initial_actuator(controller, state0, n_inputs))
+
+
+def closed_loop(
+    controller: Controller,
+    plant: System,
+    cost: Cost,
+    plant_theta,
+    substeps: int,
+    rate_limits: np.ndarray | None = None,
+):
+    """The pure closed-loop map ``(controller_state, x0, t0, K) -> trajectory``.
+
+    Returns a function ``run(state0, x0, times)`` (jittable, vmappable over runs) that
+    gives ``(xs, us, dcosts, infos, bads)``; see :func:`closed_loop_steps`.
+    """
+    steps = closed_loop_steps(controller, plant, cost, plant_theta, substeps, rate_limits)
+
+    def run(state0, x0, times):
+        _, (xs, us, dcosts, infos, bads, _) = steps(
+            initial_carry(controller, plant.n_inputs, state0, x0), times
+        )
         return xs, us, dcosts, infos, bads
 
     return run
@@ -235,6 +363,7 @@ def simulate(
     engine: Literal["loop", "scan"] = "loop",
     progress: bool = False,
     meta: Mapping[str, Any] | None = None,
+    rate_limits=None,
 ) -> SimulationResult:
     """Run ``controller`` in closed loop on ``plant`` from ``x0`` for ``t_final`` seconds.
 
@@ -261,6 +390,14 @@ def simulate(
         program (fast; ``cycle_time`` is then the run's wall time divided by the cycles).
     progress:
         Show a progress bar (loop engine).
+    rate_limits:
+        ``None`` (default): the plant receives the commanded control. Otherwise the
+        largest rate of each input (units per second; a sequence in input order, or a
+        mapping by input name, ``inf`` for unlimited): a slow actuator whose output
+        moves toward the command by at most ``rate * ts`` per sample, starting from
+        the controller's initial control. ``control`` is then what the plant
+        received and ``info["commanded_control"]`` what was asked for; the controller
+        is told the actuator's position (:func:`tell_applied_control`).
     """
     if not isinstance(plant, System):
         raise TypeError(f"plant must be an asap.System, got {type(plant).__name__}")
@@ -279,6 +416,7 @@ def simulate(
         raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
     if engine not in ("loop", "scan"):
         raise ValueError(f"engine must be 'loop' or 'scan', got {engine!r}")
+    rates = as_rate_limits(rate_limits, plant)
     cost = controller.cost if cost is None else cost
     K = int(math.floor(t_final / ts + 1e-9))
     if K < 1:
@@ -288,28 +426,31 @@ def simulate(
     plant_theta = jnp.asarray(plant.params)
 
     if engine == "scan":
-        run = jax.jit(closed_loop(controller, plant, cost, plant_theta, substeps))
-        jax.block_until_ready(run(state0, x0, times))  # compile outside the timing
+        steps = closed_loop_steps(controller, plant, cost, plant_theta, substeps, rates)
+        carry0 = initial_carry(controller, plant.n_inputs, state0, x0)
+        # compiled ahead of time, so that the timing excludes compilation without
+        # running the whole closed loop twice
+        run = jax.jit(steps).lower(carry0, times).compile()
         start = time.perf_counter()
-        xs, us, dcosts, infos, bads = jax.block_until_ready(run(state0, x0, times))
+        _, (xs, us, dcosts, infos, bads, commands) = jax.block_until_ready(run(carry0, times))
         per_cycle = (time.perf_counter() - start) / K
         cycle_times = np.full(K, per_cycle)
         timing = "amortised"
     else:
-        xs, us, dcosts, infos, bads, cycle_times = _loop(
-            controller, plant, cost, plant_theta, substeps, state0, x0, times, progress
+        xs, us, dcosts, infos, bads, cycle_times, commands = _loop(
+            controller, plant, cost, plant_theta, substeps, state0, x0, times, progress, rates
         )
         timing = "per-cycle"
 
     return _result(
         plant, cost, ts, K, substeps, engine, timing, x0, xs, us, dcosts, infos, bads,
-        cycle_times, meta,
+        cycle_times, meta, None if rates is None else commands, rates,
     )
 
 
 def _result(
     plant, cost, ts, K, substeps, engine, timing, x0, xs, us, dcosts, infos, bads,
-    cycle_times, meta,
+    cycle_times, meta, commands=None, rates=None,
 ) -> SimulationResult:
     """Assemble a :class:`SimulationResult` from the arrays of one run."""
     xs = np.asarray(xs)
@@ -320,6 +461,8 @@ def _result(
     info = {k: np.asarray(v) for k, v in infos._asdict().items()} if hasattr(
         infos, "_asdict"
     ) else {}
+    if commands is not None:
+        info["commanded_control"] = np.asarray(commands)
     bads = np.asarray(bads)
     diverged = bool(bads.any())
     meta_all = {
@@ -333,6 +476,11 @@ def _result(
         "diverged_at": float(all_times[1 + int(np.argmax(bads))]) if diverged else None,
         "plant_params": dict(zip(plant.param_names, map(float, plant.params), strict=True)),
     }
+    if rates is not None:
+        meta_all["rate_limits"] = {
+            name: (float(r) if np.isfinite(r) else None)
+            for name, r in zip(plant.input_names, rates, strict=True)
+        }
     if meta:
         meta_all.update(dict(meta))
     return SimulationResult(
@@ -350,6 +498,23 @@ def _result(
     )
 
 
+ProgressCallback = Callable[[int], None]
+
+
+def _compile(lowered, compiler_options: Mapping[str, Any] | None):
+    """Compile, dropping (with a warning) options that this XLA does not have."""
+    if not compiler_options:
+        return lowered.compile()
+    try:
+        return lowered.compile(compiler_options=dict(compiler_options))
+    except Exception as exc:  # noqa: BLE001 - XLA reports unknown options as a runtime error
+        if "compile option" not in str(exc).lower():
+            raise
+        warnings.warn(
+            f"ignoring compiler_options {dict(compiler_options)}: {exc}", stacklevel=3
+        )
+        return lowered.compile()
+
 
 def simulate_batch(
     plant: System,
@@ -361,13 +526,46 @@ def simulate_batch(
     substeps: int = 10,
     cost: Cost | None = None,
     metas: list[Mapping[str, Any]] | None = None,
+    rate_limits=None,
+    progress: bool | ProgressCallback = False,
+    chunks: int | None = None,
+    states: Sequence[Any] | None = None,
+    workers: int = 1,
+    compiler_options: Mapping[str, Any] | None = None,
 ) -> list[SimulationResult]:
     """Run a batch of closed loops that share a plant and a controller structure.
 
     Run ``i`` starts from ``x0s[i]`` with the controller's initial parameters
     ``thetas[i]``. The runs are batched with ``jax.vmap`` into one compiled program
     and give the same results as :func:`simulate` with ``engine="scan"`` run by run.
-    ``cycle_time`` is the batch's wall time divided by cycles and runs.
+    ``cycle_time`` is the batch's wall time (compilation excluded) divided by cycles
+    and runs.
+
+    Parameters
+    ----------
+    rate_limits:
+        Slow actuators, as for :func:`simulate`.
+    progress:
+        ``True`` shows a progress bar over the cycles; a callable is called with the
+        number of run-cycles (cycles times runs) completed after each chunk, to drive a
+        caller's bar.
+    chunks:
+        Run the closed loop in this many pieces of equal length (the last padded with
+        cycles that are computed and dropped), one compiled program for all. Default:
+        20 with ``progress``, else 1. The result does not depend on it beyond round-off.
+    states:
+        The controllers' initial states, one per run, in place of
+        ``controller.init_state(thetas[i])`` (for controllers whose runs differ in more
+        than their parameters); ``thetas`` then only sets the batch size and is
+        recorded nowhere else.
+    workers:
+        Split the runs into this many equal groups simulated in parallel threads (one
+        compiled program; XLA runs one program on about one CPU core, so on a machine
+        with idle cores this divides the wall time). The results do not depend on it
+        beyond round-off.
+    compiler_options:
+        XLA options for compiling the closed loop (``jax.stages.Lowered.compile``); an
+        option this XLA does not know is dropped with a warning.
     """
     thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
     x0s = np.atleast_2d(np.asarray(x0s, dtype=np.float64))
@@ -378,47 +576,128 @@ def simulate_batch(
         raise ValueError(f"x0s must have shape ({B}, {plant.n_states}), got {x0s.shape}")
     if not np.all(np.isfinite(x0s)) or not np.all(np.isfinite(thetas)):
         raise ValueError("x0s and thetas must be finite")
+    if metas is not None and len(metas) != B:
+        raise ValueError(f"metas must hold one mapping per run ({B}), got {len(metas)}")
     t_final = as_positive("t_final", t_final)
+    rates = as_rate_limits(rate_limits, plant)
     ts = controller.ts
     K = int(math.floor(t_final / ts + 1e-9))
     if K < 1:
         raise ValueError(f"t_final ({t_final}) must be at least one sample ts ({ts})")
+    if not isinstance(workers, int | np.integer) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if chunks is None:
+        chunks = 20 if progress else 1
+    if not isinstance(chunks, int | np.integer) or chunks < 1:
+        raise ValueError(f"chunks must be a positive integer, got {chunks!r}")
+    chunks = min(int(chunks), K)
+    length = -(-K // chunks)  # ceil
     cost = controller.cost if cost is None else cost
-    times = jnp.arange(K) * ts
-    states = [controller.init_state(th) for th in thetas]
-    state0 = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
-    run = jax.jit(
-        jax.vmap(
-            closed_loop(controller, plant, cost, jnp.asarray(plant.params), substeps),
-            in_axes=(0, 0, None),
-        )
+    times = jnp.arange(chunks * length) * ts
+    if states is None:
+        states = [controller.init_state(th) for th in thetas]
+    elif len(states) != B:
+        raise ValueError(f"states must hold one initial state per run ({B}), got {len(states)}")
+    state0 = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *states)
+    steps = closed_loop_steps(controller, plant, cost, jnp.asarray(plant.params), substeps, rates)
+    carry = jax.vmap(lambda s, x: initial_carry(controller, plant.n_inputs, s, x))(
+        state0, jnp.asarray(x0s)
     )
-    jax.block_until_ready(run(state0, jnp.asarray(x0s), times))
+    # equal groups of runs, one per worker thread (the last padded with copies of the
+    # last run, whose results are dropped), all through one compiled program
+    workers = min(int(workers), B)
+    size = -(-B // workers)  # ceil
+    pad = workers * size - B
+
+    def group(tree, w):
+        def part(a):
+            a = jnp.asarray(a)
+            if pad:
+                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)
+            return a[w * size : (w + 1) * size]
+
+        return jax.tree_util.tree_map(part, tree)
+
+    compile_start = time.perf_counter()
+    lowered = jax.jit(jax.vmap(steps, in_axes=(0, None))).lower(group(carry, 0), times[:length])
+    lower_s = time.perf_counter() - compile_start
+    run = _compile(lowered, compiler_options)
+    compile_s = time.perf_counter() - compile_start
+
+    bar = None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=K * B, desc="simulate_batch", unit="cycle", unit_scale=True,
+                   leave=False)
+    lock = threading.Lock()
+
+    def advance(w: int) -> list:
+        c_w, pieces = group(carry, w), []
+        runs_here = min(size, B - w * size)
+        for c in range(chunks):
+            c_w, piece = jax.block_until_ready(run(c_w, times[c * length : (c + 1) * length]))
+            pieces.append(piece)
+            done = min(length, K - c * length) * runs_here
+            with lock:
+                if bar is not None:
+                    bar.update(done)
+                elif callable(progress):
+                    progress(done)
+        return pieces
+
     start = time.perf_counter()
-    xs, us, dcosts, infos, bads = jax.block_until_ready(run(state0, jnp.asarray(x0s), times))
+    if workers == 1:
+        parts = [advance(0)]
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            parts = list(pool.map(advance, range(workers)))
     per_cycle = (time.perf_counter() - start) / (K * B)
+    if bar is not None:
+        bar.close()
+    xs, us, dcosts, infos, bads, commands = jax.tree_util.tree_map(
+        lambda *a: np.concatenate(
+            [np.concatenate([np.asarray(a[w * chunks + c]) for c in range(chunks)], axis=1)
+             for w in range(workers)],
+            axis=0,
+        )[:B, :K],
+        *[piece for pieces in parts for piece in pieces],
+    )
+    batch_meta = {
+        "batch_runs": B,
+        "batch_workers": workers,
+        "batch_trace_and_lower_s": lower_s,
+        "batch_compile_s": compile_s,
+        "batch_simulate_s": per_cycle * K * B,
+    }
     results = []
     for i in range(B):
         take = lambda a, i=i: a[i]  # noqa: E731
+        meta_i = dict(batch_meta, **(metas[i] if metas is not None else {}))
         results.append(
             _result(
                 plant, cost, ts, K, substeps, "batch", "amortised", x0s[i], take(xs),
                 take(us), take(dcosts), jax.tree_util.tree_map(take, infos), take(bads),
-                np.full(K, per_cycle), None if metas is None else metas[i],
+                np.full(K, per_cycle), meta_i, None if rates is None else take(commands), rates,
             )
         )
     return results
 
 
-def _loop(controller, plant, cost, plant_theta, substeps, state0, x0, times, progress):
+def _loop(
+    controller, plant, cost, plant_theta, substeps, state0, x0, times, progress, rates=None
+):
     """The per-sample Python loop of the "loop" engine, with timed controller calls."""
     cycle = jax.jit(controller.cycle)
     step = jax.jit(
         lambda t, x, u: plant_step(plant, cost, plant_theta, t, x, u, controller.ts, substeps)
     )
+    limit = None if rates is None else jnp.asarray(rates * controller.ts)
+    tell = jax.jit(lambda s, u: tell_applied_control(controller, s, u))
     state, x = state0, x0
+    actuator = initial_actuator(controller, state0, plant.n_inputs)
     jax.block_until_ready(cycle(state, times[0], x))  # compile outside the timing
-    xs, us, dcosts, infos, bads, cycle_times = [], [], [], [], [], []
+    xs, us, dcosts, infos, bads, cycle_times, commands = [], [], [], [], [], [], []
     iterator = range(times.shape[0])
     if progress:
         from tqdm.auto import tqdm
@@ -430,22 +709,31 @@ def _loop(controller, plant, cost, plant_theta, substeps, state0, x0, times, pro
         if bad:
             xs.append(x)
             us.append(jnp.zeros(plant.n_inputs))
+            commands.append(jnp.zeros(plant.n_inputs))
             dcosts.append(jnp.zeros(()))
             infos.append(infos[-1])
             bads.append(True)
             cycle_times.append(0.0)
             continue
         start = time.perf_counter()
-        state_new, u, info = jax.block_until_ready(cycle(state, t, x))
+        state_new, command, info = jax.block_until_ready(cycle(state, t, x))
         cycle_times.append(time.perf_counter() - start)
+        if limit is None:
+            u = command
+        else:
+            u = apply_rate_limits(actuator, command, limit)
+            state_new = tell(state_new, u)
         x_next, dcost = step(t, x, u)
         if not (bool(jnp.all(jnp.isfinite(x_next))) and bool(jnp.all(jnp.isfinite(u)))):
             bad = True
             x_next, u, dcost = x, jnp.zeros_like(u), jnp.zeros(())
+            command = jnp.zeros_like(command)
         else:
             state = state_new
+            actuator = u
         xs.append(x_next)
         us.append(u)
+        commands.append(command)
         dcosts.append(dcost)
         infos.append(info)
         bads.append(bad)
@@ -458,4 +746,5 @@ def _loop(controller, plant, cost, plant_theta, substeps, state0, x0, times, pro
         infos_stacked,
         np.asarray(bads),
         np.asarray(cycle_times),
+        jnp.stack(commands),
     )
