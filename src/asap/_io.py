@@ -18,6 +18,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; a results file is not
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -47,7 +47,6 @@ import json
 import os
 import re
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -58,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import optimize, signal
 
+from asap._io import write_text
 from asap.integrators import integrate
 from asap.models.robotic_fish import (
     LUMPED_NAMES,
@@ -1119,18 +1119,9 @@ def _run_rows(batch: RunBatch, scores: _SetScores, extra: _SetScores | None = No
 
 def write_json_atomic(path: str | os.PathLike, payload: dict) -> None:
     """Write ``payload`` as JSON to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(payload, handle, indent=2, allow_nan=True)
-            handle.write("\n")
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # serialise first, so a payload that cannot be written leaves the old file alone
+    text = json.dumps(payload, indent=2, allow_nan=True) + "\n"
+    write_text(path, text)
 
 
 def identify_fish(

@@ -16,7 +16,6 @@ import csv
 import json
 import math
 import os
-import tempfile
 import threading
 import time
 import warnings
@@ -30,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asap._io import write_atomic
 from asap._validation import as_positive, as_vector
 from asap.cost import Cost
 from asap.integrators import rk4_step
@@ -186,16 +186,7 @@ class SimulationResult:
             "meta": self.meta,
         }
         arrays["header"] = np.asarray(json.dumps(header))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-        os.close(fd)
-        try:
-            np.savez_compressed(tmp, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-        return path
+        return write_atomic(path, lambda tmp: np.savez_compressed(tmp, **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> SimulationResult:
@@ -222,8 +213,6 @@ class SimulationResult:
 
         The last row has no control (nothing is applied after the final time).
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         names = (
             ["time"]
             + list(self.state_names)
@@ -231,12 +220,12 @@ class SimulationResult:
             + list(self.input_names)
             + ["running_cost", "cost_to_date"]
         )
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".csv")
-        try:
-            with os.fdopen(fd, "w", newline="") as fh:
+        K = self.control.shape[0]
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "w", newline="") as fh:
                 writer = csv.writer(fh)
                 writer.writerow(names)
-                K = self.control.shape[0]
                 for k in range(self.time.shape[0]):
                     controls = (
                         [repr(float(v)) for v in self.control[k]]
@@ -250,11 +239,8 @@ class SimulationResult:
                         + controls
                         + [repr(float(self.running_cost[k])), repr(float(self.cost_to_date[k]))]
                     )
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-        return path
+
+        return write_atomic(path, write)
 
     def plot(self, path: str | os.PathLike | None = None):
         """States against references and controls over time (see :mod:`asap.plotting`)."""

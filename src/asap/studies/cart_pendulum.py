@@ -132,7 +132,7 @@ def plot_swing_up(results: dict[int, SimulationResult], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from asap._io import write_atomic
+    from asap.plotting import save_figure
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for order, result in results.items():
@@ -147,5 +147,5 @@ def plot_swing_up(results: dict[int, SimulationResult], path: Path) -> None:
     axes[2].set_xlabel("time (s)")
     axes[0].legend()
     fig.tight_layout()
-    write_atomic(path, lambda p: fig.savefig(p, format="png", dpi=120))
+    save_figure(fig, path, formats=("png",))
     plt.close(fig)
