@@ -35,15 +35,3 @@ def integrate(
 
     _, ys = jax.lax.scan(body, y0, jnp.arange(steps))
     return jnp.concatenate([y0[None], ys], axis=0)
-
-
-def integrate_final(
-    field: VectorField, y0: jax.Array, t0: jax.Array, dt: jax.Array, steps: int
-) -> jax.Array:
-    """RK4 over ``steps`` uniform steps; returns the final value only."""
-
-    def body(y, k):
-        return rk4_step(field, y, t0 + k * dt, dt), None
-
-    y, _ = jax.lax.scan(body, y0, jnp.arange(steps))
-    return y
