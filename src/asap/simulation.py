@@ -31,8 +31,8 @@ import numpy as np
 
 from asap._io import write_atomic
 from asap._validation import as_positive, as_vector
+from asap.adjoint import step_map
 from asap.cost import Cost
-from asap.integrators import rk4_step
 from asap.system import System
 
 
@@ -49,19 +49,21 @@ class Controller(Protocol):
 
 
 def plant_step(plant: System, cost: Cost, theta, t, x, u, ts: float, substeps: int):
-    """Advance the plant over one sample with ``u`` held; returns (x_next, cost increment)."""
+    """Advance the plant over one sample with ``u`` held; returns (x_next, cost increment).
+
+    The same RK4 step with running cost as the controller's prediction
+    (:func:`asap.adjoint.step_map`), on ``substeps`` finer steps.
+    """
     dt = ts / substeps
+    step = step_map(plant, cost, theta, dt)
 
-    def field(y, tt):
-        xx = y[:-1]
-        return jnp.concatenate([plant.f(xx, u, theta), cost.running_cost(xx, tt)[None]])
+    def body(carry, k):
+        xx, j = carry
+        x_next, dj = step(xx, t + k * dt, u)
+        return (x_next, j + dj), None
 
-    def body(y, k):
-        return rk4_step(field, y, t + k * dt, dt), None
-
-    y0 = jnp.concatenate([x, jnp.zeros(1)])
-    y, _ = jax.lax.scan(body, y0, jnp.arange(substeps))
-    return y[:-1], y[-1]
+    (x_next, j), _ = jax.lax.scan(body, (x, jnp.zeros((), x.dtype)), jnp.arange(substeps))
+    return x_next, j
 
 
 def as_rate_limits(rate_limits, system: System) -> np.ndarray | None:
