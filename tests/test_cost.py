@@ -18,6 +18,18 @@ def test_quadratic_tracking_cost_and_wrapping():
     assert float(wrap_angle(-jnp.pi)) == pytest.approx(np.pi)
 
 
+def test_diagonal_and_full_weights_give_the_quadratic_form():
+    # a diagonal weight takes an elementwise path, a full one a matrix product
+    rng = np.random.default_rng(0)
+    x, ref = rng.normal(size=3), rng.normal(size=3)
+    full = np.array([[2.0, 0.5, 0.0], [0.5, 1.0, 0.2], [0.0, 0.2, 3.0]])
+    for W in (np.diag([2.0, 0.0, 3.0]), full):
+        cost = asap.QuadraticTrackingCost(W, W, ref)
+        e = x - ref
+        np.testing.assert_allclose(cost.running_cost(jnp.asarray(x), 0.0), 0.5 * e @ W @ e)
+        np.testing.assert_allclose(cost.terminal_cost(jnp.asarray(x), 0.0), 0.5 * e @ W @ e)
+
+
 @pytest.mark.parametrize(
     "Q, P, ref, match",
     [

@@ -119,18 +119,34 @@ class QuadraticTrackingCost(Cost):
         mask = np.zeros(n, dtype=bool)
         mask[list(angles)] = True
         self._angle_mask = mask
-        Qj, Pj = jnp.asarray(Qm), jnp.asarray(Pm)
-
-        def running(x, t):
-            e = self.error(x, t)
-            return 0.5 * e @ Qj @ e
-
-        def terminal(x, t):
-            e = self.error(x, t)
-            return 0.5 * e @ Pj @ e
+        running = self._quadratic_form(Qm)
+        terminal = self._quadratic_form(Pm)
 
         object.__setattr__(self, "running", running)
         object.__setattr__(self, "terminal", terminal)
+
+    def _quadratic_form(self, W: np.ndarray):
+        """``(x, t) -> 1/2 e^T W e``.
+
+        A diagonal weight is applied elementwise: on the CPU a matrix product inside
+        the prediction loop is a separate kernel that breaks fusion of the RK4 stages,
+        and that alone made up much of a cycle's time.
+        """
+        if np.array_equal(W, np.diag(np.diag(W))):
+            w = jnp.asarray(np.diag(W))
+
+            def form(x, t):
+                e = self.error(x, t)
+                return 0.5 * jnp.sum(w * e * e)
+
+        else:
+            Wj = jnp.asarray(W)
+
+            def form(x, t):
+                e = self.error(x, t)
+                return 0.5 * e @ Wj @ e
+
+        return form
 
     def reference(self, t: jax.Array) -> jax.Array:
         """The desired state ``x_d(t)``."""
