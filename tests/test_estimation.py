@@ -473,7 +473,7 @@ def test_paper_p0_values_stay_bounded_and_converge(pendulum, pendulum_run, paper
     # within 1 % after 20 s: the foh filter residual biases the regression by ~0.3 % here
     np.testing.assert_allclose(estimates[-1], theta_star, rtol=1e-2)
     assert not np.any(np.asarray(states.skipped))
-    for P in (np.asarray(states.rls[0].P), np.asarray(states.rls[1].P)):
+    for P in (np.asarray(P) for P in est.covariances(states)):  # (time, p, p) per group
         np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
         assert np.all(np.linalg.eigvalsh(P) > 0)
     assert np.all(np.asarray(states.excitation[-1]) > 1e-3)  # the multi-sine excites
@@ -546,8 +546,10 @@ def test_shared_parameter_per_row_combination(shared):
     assert [g.params for g in first.parameterisation.groups] == [(0,), (0, 1)]
     states, estimates = run_online(first, [0.5, 1.0], xs, inputs)
     last = jax.tree_util.tree_map(lambda a: a[-1], states)
-    k_rows = np.array([float(last.rls[0].theta[0]), float(last.rls[1].theta[0])])
-    c = float(last.rls[1].theta[1])
+    row0, row1 = first.group_estimates(last)
+    assert row0.shape == (1,) and row1.shape == (2,)  # unpadded
+    k_rows = np.array([float(row0[0]), float(row1[0])])
+    c = float(row1[1])
     # "first": row 0 owns k; "mean": the rows' estimates of k are averaged
     np.testing.assert_array_equal(estimates[-1], [k_rows[0], c])
     np.testing.assert_allclose(np.asarray(mean.estimate(last)), [k_rows.mean(), c], rtol=1e-15)
@@ -561,7 +563,7 @@ def test_shared_parameter_joint(shared):
     assert lp.groups == (((0, 1), (0, 1)),)
     est = OnlineEstimator(lp, DiscreteRLS(2, p0=1e4), ts=ts, hold="foh")
     states, estimates = run_online(est, [0.5, 1.0], xs, inputs)
-    np.testing.assert_array_equal(estimates[-1], np.asarray(states.rls[0].theta[-1]))
+    np.testing.assert_array_equal(estimates[-1], np.asarray(est.group_estimates(states)[0][-1]))
     assert np.asarray(states.eps).shape == (len(xs), 2)
     np.testing.assert_allclose(estimates[-1], system.params, rtol=1e-2)
 
@@ -666,3 +668,39 @@ def test_non_finite_measurement_is_skipped_and_filters_restart(
     assert not updated[102] and not updated[251] and updated[103] and updated[252]
     np.testing.assert_array_equal(estimates[102], estimates[99])
     np.testing.assert_allclose(estimates[-1], pendulum.params, rtol=1e-2)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"bounds": ([0.0, 0.0, 0.0], [50.0, 5.0, 5.0]), "max_eigenvalue": 4e4,
+          "forgetting": 0.99}],
+)
+def test_stacked_groups_equal_separate_estimators(pendulum, pendulum_run, options):
+    # the groups (sizes 2 and 1) are padded and updated in one vmap; each must get
+    # exactly what its own estimator, fed the same filtered samples, computes
+    ts, inputs, xs, _ = pendulum_run
+    lp = LinearParameterisation(pendulum)
+    assert [len(g.params) for g in lp.groups] == [2, 1]
+    est = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=5e4, **options), ts=ts)
+    theta0 = 0.5 * pendulum.params
+    states, _ = run_online(est, theta0, xs, inputs)
+    u_prev = np.concatenate([inputs[:1], inputs])[: len(xs)]
+    filters = est.filter.init()
+    singles = [
+        e.init(jnp.asarray(theta0)[jnp.asarray(g.params)])
+        for e, g in zip(est.estimators, lp.groups, strict=True)
+    ]
+    filter_step = jax.jit(est.filter.step)
+    updates = [jax.jit(e.update) for e in est.estimators]
+    for k in range(len(xs)):
+        filters, z, phi_f, valid = filter_step(filters, xs[k], u_prev[k], jnp.asarray(theta0))
+        if bool(valid):
+            singles = [
+                update(s, z[np.asarray(g.rows)], phi_f[np.ix_(g.rows, g.params)])
+                for update, s, g in zip(updates, singles, lp.groups, strict=True)
+            ]
+    for k, (theta, P) in enumerate(
+        zip(est.group_estimates(states), est.covariances(states), strict=True)
+    ):
+        np.testing.assert_allclose(theta[-1], singles[k].theta, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(P[-1], singles[k].P, rtol=1e-9, atol=1e-9)

@@ -16,9 +16,8 @@ is a Runge-Kutta method of the same order) and at the same time the exact gradie
 Hessian of the predicted cost, so prediction and synthesis never disagree. All step
 derivatives are evaluated in parallel; the sequential sweeps are one matrix-vector,
 respectively two matrix-matrix products per step, which is what makes a cycle fast.
-Those products are written as broadcasts and sums rather than ``@``: on the CPU a
-``dot`` of a few-by-few matrix is a library call per loop iteration, while elementwise
-work fuses into one kernel (measured 2-2.5x faster sweeps).
+Those products are broadcasts and sums (:mod:`asap._linalg`), which fuse, rather than
+``dot`` library calls, which on the CPU cost more than the arithmetic.
 """
 
 from __future__ import annotations
@@ -26,20 +25,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from asap._linalg import congruence, transpose_times
 from asap.cost import Cost
 from asap.integrators import rk4_step
 from asap.system import System
-
-
-def transpose_times(F: jax.Array, v: jax.Array) -> jax.Array:
-    """``F^T v`` for a small square ``F``, as a fusible broadcast and sum."""
-    return jnp.sum(F * v[:, None], axis=0)
-
-
-def congruence(F: jax.Array, W: jax.Array) -> jax.Array:
-    """``F^T W F`` for small square ``F`` and ``W``, as fusible broadcasts and sums."""
-    WF = jnp.sum(W[:, :, None] * F[None, :, :], axis=1)
-    return jnp.sum(F[:, :, None] * WF[:, None, :], axis=0)
 
 
 def step_map(system: System, cost: Cost, theta, dt):

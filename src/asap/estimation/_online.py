@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asap._linalg import matvec, put, take
 from asap._validation import as_positive, as_vector
 from asap.estimation._filters import FilterState, RegressionFilter
 from asap.estimation._parameterisation import LinearParameterisation
@@ -36,11 +37,17 @@ class OnlineState(NamedTuple):
     Attributes
     ----------
     rls:
-        One :class:`RLSState` per estimator group (per row, or one when ``joint``).
+        The estimator groups (one per row, or one when ``joint``) stacked into one
+        :class:`RLSState` with a leading group axis: ``theta`` ``(G, p)``, ``P``
+        ``(G, p, p)``, ``eps`` ``(G, q)``, ``skipped`` and ``count`` ``(G,)``, where ``p``
+        is the largest group's size; smaller groups are padded (see
+        :meth:`OnlineEstimator.group_estimates` and :meth:`OnlineEstimator.covariances`
+        for the unpadded values). One ``vmap`` then updates every group.
     filters:
         The regression filters.
     information:
-        Per group, the exponentially weighted mean of ``phi_f phi_f^T / m``.
+        ``(G, p, p)``: per group, the exponentially weighted mean of
+        ``phi_f phi_f^T / m`` (zero in the padding).
     base:
         The full parameter vector given to ``init``: the known parameters' values (used
         in ``kappa``) and the initial guesses of the unknown ones.
@@ -58,9 +65,9 @@ class OnlineState(NamedTuple):
         Samples processed.
     """
 
-    rls: tuple[RLSState, ...]
+    rls: RLSState
     filters: FilterState
-    information: tuple[jax.Array, ...]
+    information: jax.Array
     base: jax.Array
     z: jax.Array
     eps: jax.Array
@@ -150,6 +157,28 @@ class OnlineEstimator:
             self, "_estimators", tuple(self.rls.restrict(g.params) for g in lp.groups)
         )
         object.__setattr__(self, "_combination", lp.combination())
+        # the groups stacked and padded to the largest, for one vmapped update
+        sizes = [len(g.params) for g in lp.groups]
+        width = max(sizes)
+        n_groups = len(lp.groups)
+        active = np.zeros((n_groups, width), dtype=bool)
+        params = np.zeros((n_groups, width), dtype=int)
+        p0 = np.tile(np.eye(width), (n_groups, 1, 1))
+        lower = np.full((n_groups, width), -np.inf)
+        upper = np.full((n_groups, width), np.inf)
+        for k, (est, g) in enumerate(zip(self._estimators, lp.groups, strict=True)):
+            n = len(g.params)
+            active[k, :n] = True
+            params[k, :n] = g.params
+            p0[k, :n, :n] = est.p0
+            lower[k, :n], upper[k, :n] = est.bounds
+        flat = np.concatenate([k * width + np.arange(n) for k, n in enumerate(sizes)])
+        object.__setattr__(self, "_active", active)
+        object.__setattr__(self, "_group_params", params)
+        object.__setattr__(self, "_group_rows", np.asarray([g.rows for g in lp.groups]))
+        object.__setattr__(self, "_group_p0", p0)
+        object.__setattr__(self, "_group_bounds", (lower, upper))
+        object.__setattr__(self, "_flat_estimates", flat)
 
     @property
     def filter(self) -> RegressionFilter:
@@ -176,11 +205,23 @@ class OnlineEstimator:
         if base.shape != (lp.system.n_params,):
             raise ValueError(f"theta0 must have shape ({lp.system.n_params},), got {base.shape}")
         theta_u = lp.unknown_params(base)
-        rls = tuple(
-            est.init(theta_u[jnp.asarray(g.params)], n_obs=len(g.rows))
-            for est, g in zip(self._estimators, lp.groups, strict=True)
+        active = jnp.asarray(self._active)
+        theta_groups = jnp.where(active, theta_u[jnp.asarray(self._group_params)], 0.0)
+        lower, upper = self._group_bounds
+        if not isinstance(theta0, jax.core.Tracer):
+            t = np.asarray(theta_groups)
+            if np.any(t < lower) or np.any(t > upper):
+                raise ValueError(f"theta0 {np.asarray(theta_u)} lies outside the bounds")
+        n_groups, width = self._active.shape
+        q = self._group_rows.shape[1]
+        rls = RLSState(
+            theta=theta_groups,
+            P=jnp.asarray(self._group_p0),
+            eps=jnp.zeros((n_groups, q)),
+            skipped=jnp.zeros(n_groups, dtype=bool),
+            count=jnp.zeros(n_groups, dtype=jnp.int64),
         )
-        info = tuple(jnp.zeros((len(g.params),) * 2) for g in lp.groups)
+        info = jnp.zeros((n_groups, width, width))
         nan = jnp.full(lp.n_rows, jnp.nan, dtype=jnp.float64)
         return OnlineState(
             rls=rls,
@@ -203,48 +244,106 @@ class OnlineEstimator:
         """
         lp = self.parameterisation
         filters, z, phi_f, valid = self._filter.step(state.filters, x, u_prev, state.base)
-        new_rls, new_info, eps = [], [], jnp.full(lp.n_rows, jnp.nan, dtype=jnp.float64)
-        bad_update = jnp.asarray(False)
+        active = jnp.asarray(self._active)  # (G, p)
+        zg, phig = self._group_samples(z, phi_f)  # (G, q), (G, q, p)
+        zg = jnp.where(valid, zg, 0.0)
+        phig = jnp.where(valid, phig, 0.0)
+        m = self._normalising_signals(phig)  # (G, q)
+        lower, upper = self._group_bounds
+        old = state.rls
+        theta, P, eps_g, ok = jax.vmap(self.rls.update_arrays)(
+            old.theta, old.P, zg, phig, m, jnp.asarray(self._group_p0), jnp.asarray(lower),
+            jnp.asarray(upper), active,
+        )
+        # the priming sample and rejected ones leave the estimator untouched
+        bad = valid & ~ok
+        ok = valid & ok
+        rls = RLSState(
+            theta=jnp.where(ok[:, None], theta, old.theta),
+            P=jnp.where(ok[:, None, None], P, old.P),
+            eps=jnp.where(ok[:, None], eps_g, jnp.where(valid, jnp.nan, old.eps)),
+            skipped=jnp.where(valid, bad, old.skipped),
+            count=old.count + ok.astype(old.count.dtype),
+        )
         w = float(np.exp(-self.ts / self.excitation_window))
-        for est, g, old, info in zip(
-            self._estimators, lp.groups, state.rls, state.information, strict=True
-        ):
-            rows, params = jnp.asarray(g.rows), jnp.asarray(g.params)
-            zg = jnp.where(valid, z[rows], 0.0)
-            phig = jnp.where(valid, phi_f[rows][:, params], 0.0)
-            upd = est.update(old, zg, phig)
-            # the priming sample and rejected ones leave the estimator untouched
-            upd = jax.tree_util.tree_map(lambda n, o: jnp.where(valid, n, o), upd, old)
-            bad_update = bad_update | (valid & upd.skipped)
-            ok = valid & ~upd.skipped
-            new_rls.append(upd)
-            m = est.normalising_signal(phig)
-            s = w * info + (1.0 - w) * (phig.T / m) @ phig
-            new_info.append(jnp.where(ok, s, info))
-            eps = eps.at[rows].set(jnp.where(ok, upd.eps, jnp.nan))
-        excitation = jnp.stack([_smallest_eigenvalue(s) for s in new_info])
+        outer = jnp.sum((phig / m[:, :, None])[:, :, :, None] * phig[:, :, None, :], axis=1)
+        info = jnp.where(ok[:, None, None], w * state.information + (1.0 - w) * outer,
+                         state.information)
+        eps_rows = jnp.where(ok[:, None], eps_g, jnp.nan).reshape(-1)
+        eps = put(jnp.full(lp.n_rows, jnp.nan, dtype=jnp.float64), self._group_rows.reshape(-1),
+                  eps_rows)
         finite_x = jnp.all(jnp.isfinite(jnp.asarray(x, dtype=jnp.float64)))
         # rejected: a non-finite measurement, or a propagation or update that failed
-        skipped = ~finite_x | (state.filters.primed & ~valid) | bad_update
+        skipped = ~finite_x | (state.filters.primed & ~valid) | jnp.any(bad)
         return OnlineState(
-            rls=tuple(new_rls),
+            rls=rls,
             filters=filters,
-            information=tuple(new_info),
+            information=info,
             base=state.base,
             z=jnp.where(valid, z, jnp.nan),
             eps=eps,
-            excitation=excitation,
-            updated=valid & ~bad_update,
+            excitation=self._excitation(info),
+            updated=valid & ~jnp.any(bad),
             skipped=skipped,
             count=state.count + 1,
         )
 
+    def _group_samples(self, z: jax.Array, phi_f: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Each group's ``z`` ``(G, q)`` and regressors ``(G, q, p)``, zero-padded.
+
+        Built from static slices (the groups are known when tracing), which fuse,
+        rather than an index-array gather, which is a kernel of its own.
+        """
+        width = self._active.shape[1]
+        zs, phis = [], []
+        for g in self.parameterisation.groups:
+            zs.append(take(z, g.rows))
+            block = take(take(phi_f, g.rows).T, g.params).T  # (q, p_g)
+            phis.append(jnp.pad(block, ((0, 0), (0, width - len(g.params)))))
+        return jnp.stack(zs), jnp.stack(phis)
+
+    def _normalising_signals(self, phig: jax.Array) -> jax.Array:
+        """``m`` of each group's observations ``(G, q)``, on the unpadded regressors."""
+        norm = self.rls.normaliser
+        if norm is None or not callable(norm):
+            # 1 + phi^T phi and a constant do not see the zero padding
+            return jnp.stack([self.rls.normalising_signal(p) for p in phig])
+        return jnp.stack(
+            [
+                est.normalising_signal(phig[k][:, : est.n_params])
+                for k, est in enumerate(self._estimators)
+            ]
+        )
+
+    def _excitation(self, info: jax.Array) -> jax.Array:
+        """Smallest eigenvalue of each group's information matrix, ``(G,)``."""
+        active = jnp.asarray(self._active)
+        if self._active.shape[1] <= 2:
+            return jnp.stack(
+                [_smallest_eigenvalue(s[: est.n_params, : est.n_params])
+                 for s, est in zip(info, self._estimators, strict=True)]
+            )
+        # a padded diagonal above every real eigenvalue (the trace bounds them) keeps
+        # the padding out of the minimum; one batched eigvalsh for all groups
+        lift = jnp.trace(info, axis1=1, axis2=2) + 1.0
+        padded = info + jax.vmap(jnp.diag)(jnp.where(active, 0.0, lift[:, None]))
+        return jnp.linalg.eigvalsh(padded)[:, 0]
+
     def estimate(self, state: OnlineState) -> jax.Array:
         """The full parameter vector: ``state.base`` with the combined estimates."""
-        theta_groups = jnp.concatenate([r.theta for r in state.rls])
-        theta_u = jnp.asarray(self._combination) @ theta_groups
+        theta_groups = state.rls.theta.reshape(-1)[jnp.asarray(self._flat_estimates)]
+        theta_u = matvec(jnp.asarray(self._combination), theta_groups)
         return self.parameterisation.full_params(theta_u, state.base)
 
+    def group_estimates(self, state: OnlineState) -> tuple[jax.Array, ...]:
+        """Each group's estimate (over that group's parameters), unpadded."""
+        return tuple(
+            state.rls.theta[..., k, : est.n_params] for k, est in enumerate(self._estimators)
+        )
+
     def covariances(self, state: OnlineState) -> tuple[jax.Array, ...]:
-        """Each group's covariance ``P`` (over that group's parameters)."""
-        return tuple(r.P for r in state.rls)
+        """Each group's covariance ``P`` (over that group's parameters), unpadded."""
+        return tuple(
+            state.rls.P[..., k, : est.n_params, : est.n_params]
+            for k, est in enumerate(self._estimators)
+        )

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asap._linalg import matvec, put, take
 from asap.system import System
 
 
@@ -224,11 +225,11 @@ class LinearParameterisation:
         theta_u = jnp.asarray(theta_u, dtype=jnp.float64)
         if theta_u.shape != (self.n_unknown,):
             raise ValueError(f"theta_u must have shape ({self.n_unknown},), got {theta_u.shape}")
-        return self._base(base).at[self.unknown_indices].set(theta_u)
+        return put(self._base(base), self.unknown, theta_u)
 
     def unknown_params(self, theta: jax.Array) -> jax.Array:
         """``theta_U``: the unknown entries of a full parameter vector."""
-        return jnp.asarray(theta, dtype=jnp.float64)[self.unknown_indices]
+        return take(jnp.asarray(theta, dtype=jnp.float64), self.unknown)
 
     # ------------------------------------------------------------------ the model
     def regressor(self, x: jax.Array, u: jax.Array, base: jax.Array | None = None) -> jax.Array:
@@ -238,24 +239,29 @@ class LinearParameterisation:
         """
         base = self._base(base)
         jac = jax.jacfwd(
-            lambda tu: self.system.dynamics(x, u, base.at[self.unknown_indices].set(tu))
-        )(base[self.unknown_indices])
-        return jac[jnp.asarray(self.rows)]
+            lambda tu: self.system.dynamics(x, u, put(base, self.unknown, tu))
+        )(take(base, self.unknown))
+        return take(jac, self.rows)
 
     def offset(self, x: jax.Array, u: jax.Array, base: jax.Array | None = None) -> jax.Array:
         """``kappa_i(x, u) = f_i - phi_i^T theta_U`` for every row, ``(n_rows,)``."""
-        base = self._base(base)
-        f = self.system.dynamics(x, u, base)[jnp.asarray(self.rows)]
-        return f - self.regressor(x, u, base) @ base[self.unknown_indices]
+        return self.signals(x, u, base)[1]
 
     def signals(
         self, x: jax.Array, u: jax.Array, base: jax.Array | None = None
     ) -> tuple[jax.Array, jax.Array]:
         """``(phi, kappa)`` at ``(x, u)``: the regressor and the offset of every row."""
         base = self._base(base)
-        phi = self.regressor(x, u, base)
-        f = self.system.dynamics(x, u, base)[jnp.asarray(self.rows)]
-        return phi, f - phi @ base[self.unknown_indices]
+        theta_u = take(base, self.unknown)
+
+        def rows_of_f(tu):
+            f = take(self.system.dynamics(x, u, put(base, self.unknown, tu)), self.rows)
+            return f, f
+
+        # one forward pass gives the regressor and f; kappa = f - phi theta_U exactly
+        # because f is linear in theta_U
+        phi, f = jax.jacfwd(rows_of_f, has_aux=True)(theta_u)
+        return phi, f - matvec(phi, theta_u)
 
     # ------------------------------------------------------------------ estimators
     def combination(self) -> np.ndarray:

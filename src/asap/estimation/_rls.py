@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asap._linalg import congruence, matmul, matvec
 from asap._validation import as_bounds, as_positive, as_symmetric
 
 Normaliser = Callable[[jax.Array], jax.Array]
@@ -69,7 +70,7 @@ class RLSState(NamedTuple):
 
 def default_normaliser(phi: jax.Array) -> jax.Array:
     """``m = 1 + phi^T phi``: keeps ``phi / m`` bounded whatever ``phi`` does."""
-    return 1.0 + phi @ phi
+    return 1.0 + jnp.sum(phi * phi)
 
 
 def _optional_positive(name: str, value) -> float | None:
@@ -167,20 +168,10 @@ class _RLSBase:
                 f"(the state was made with n_obs={q}), got {z.shape} and {phi.shape}"
             )
         m = self.normalising_signal(phi)
-        weight, lam = self._information(m)
-        eps = z - phi @ state.theta
-        theta, P = _information_update(state.theta, state.P, eps, phi, weight, lam, self.dead_zone)
-        P = self._condition(P)
         lo, hi = self.bounds
-        if np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)):
-            # Euclidean projection onto the box: the estimate never leaves it
-            theta = jnp.clip(theta, jnp.asarray(lo), jnp.asarray(hi))
-        ok = (
-            jnp.all(jnp.isfinite(z))
-            & jnp.all(jnp.isfinite(phi))
-            & jnp.all(jnp.isfinite(m) & (m > 0))
-            & jnp.all(jnp.isfinite(theta))
-            & jnp.all(jnp.isfinite(P))
+        theta, P, eps, ok = self.update_arrays(
+            state.theta, state.P, z, phi, m, jnp.asarray(self.p0), jnp.asarray(lo),
+            jnp.asarray(hi), jnp.ones(self.n_params, dtype=bool),
         )
         return RLSState(
             theta=jnp.where(ok, theta, state.theta),
@@ -189,6 +180,32 @@ class _RLSBase:
             skipped=~ok,
             count=state.count + ok.astype(state.count.dtype),
         )
+
+    def update_arrays(self, theta, P, z, phi, m, p0, lower, upper, active):
+        """The update on plain arrays: ``(theta, P, eps, ok)``, not yet guarded by ``ok``.
+
+        ``p0``, ``lower`` and ``upper`` are this estimator's (or one group's restriction
+        of them); ``active`` ``(p,)`` marks real parameters. Padded entries (``active``
+        False, zero regressor, ``P`` block decoupled from the rest) stay untouched by
+        the update and are left out of the trace that ``reset_trace`` tests, so that
+        groups of different sizes can be stacked and updated in one ``vmap``.
+        """
+        weight, lam = self._information(m)
+        eps = z - matvec(phi, theta)
+        theta, P = _information_update(theta, P, eps, phi, weight, lam, self.dead_zone)
+        P = self._condition(P, p0, active)
+        lo, hi = self.bounds
+        if np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)):
+            # Euclidean projection onto the box: the estimate never leaves it
+            theta = jnp.clip(theta, lower, upper)
+        ok = (
+            jnp.all(jnp.isfinite(z))
+            & jnp.all(jnp.isfinite(phi))
+            & jnp.all(jnp.isfinite(m) & (m > 0))
+            & jnp.all(jnp.isfinite(theta))
+            & jnp.all(jnp.isfinite(P))
+        )
+        return theta, P, eps, ok
 
     def restrict(self, indices) -> _RLSBase:
         """The same configuration on a subset of the parameters (sub-block of ``p0``)."""
@@ -202,8 +219,12 @@ class _RLSBase:
     def _information(self, m: jax.Array) -> tuple[jax.Array, float]:
         raise NotImplementedError
 
-    def _condition(self, P: jax.Array) -> jax.Array:
-        """Anti-windup: eigenvalue bounds, then a reset to ``p0`` above ``reset_trace``."""
+    def _condition(self, P: jax.Array, p0: jax.Array, active: jax.Array) -> jax.Array:
+        """Anti-windup: eigenvalue bounds, then a reset to ``p0`` above ``reset_trace``.
+
+        The eigenvalue clip is a spectral function, so a decoupled padded block cannot
+        affect the real one; the trace is taken over the ``active`` entries only.
+        """
         P = 0.5 * (P + P.T)
         if self.max_eigenvalue is not None or self.min_eigenvalue is not None:
             w, v = jnp.linalg.eigh(P)
@@ -215,7 +236,8 @@ class _RLSBase:
             P = (v * w) @ v.T
             P = 0.5 * (P + P.T)
         if self.reset_trace is not None:
-            P = jnp.where(jnp.trace(P) > self.reset_trace, jnp.asarray(self.p0), P)
+            trace = jnp.sum(jnp.where(active, jnp.diagonal(P), 0.0))
+            P = jnp.where(trace > self.reset_trace, p0, P)
         return P
 
 
@@ -228,14 +250,15 @@ def _information_update(theta, P, eps, phi, weight, lam, dead_zone):
         phi = jnp.where(active[:, None], phi, 0.0)
         eps = jnp.where(active, eps, 0.0)
     noise = 1.0 / weight  # the observation "noise variance" m (discrete) or m^2/ts
-    s = lam * jnp.diag(noise) + phi @ P @ phi.T
+    phi_P = matmul(phi, P)  # (q, p)
+    s = lam * jnp.diag(noise) + matmul(phi_P, phi.T)
     if phi.shape[0] == 1:
-        gain = (phi @ P).T / s[0, 0]  # the scalar case of (15): no solve to compile
+        gain = phi_P.T / s[0, 0]  # the scalar case of (15): no solve to compile
     else:
-        gain = jnp.linalg.solve(s, phi @ P).T  # P phi^T s^-1, (p, q)
-    theta_new = theta + gain @ eps
-    a = jnp.eye(P.shape[0]) - gain @ phi
-    P_new = (a @ P @ a.T + lam * (gain * noise) @ gain.T) / lam
+        gain = jnp.linalg.solve(s, phi_P).T  # P phi^T s^-1, (p, q)
+    theta_new = theta + matvec(gain, eps)
+    a = jnp.eye(P.shape[0]) - matmul(gain, phi)
+    P_new = (congruence(a.T, P) + lam * matmul(gain * noise, gain.T)) / lam
     if dead_zone > 0.0:
         idle = ~jnp.any(active)
         theta_new = jnp.where(idle, theta, theta_new)
