@@ -12,6 +12,7 @@ from asap.insertion import (
     insertion_hessian,
     quadratic_model,
     second_order_action,
+    symmetric_eigen,
 )
 from asap.models import cart_pendulum
 from asap.rollout import rollout_cost
@@ -220,6 +221,28 @@ def test_closed_form_gamma_delta_agree_with_the_papers_expression(case):
         gamma_sym = 0.5 * (gamma_paper + gamma_paper.T)
         np.testing.assert_allclose(gamma, gamma_sym, rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(delta, delta_paper, rtol=1e-10, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "M",
+    [
+        [[3.0]],
+        [[2.0, 0.7], [0.7, -1.0]],
+        [[1.0, 0.0], [0.0, 4.0]],
+        [[4.0, 0.0], [0.0, 1.0]],
+        [[2.0, 0.0], [0.0, 2.0]],
+        [[1e-3, -5.0], [-5.0, 1e4]],
+        [[1.0, 0.2, 0.0], [0.2, 2.0, 0.1], [0.0, 0.1, -3.0]],
+    ],
+)
+def test_symmetric_eigen_closed_forms_agree_with_lapack(M):
+    M = jnp.asarray(M)
+    eig, vec = symmetric_eigen(M)
+    np.testing.assert_allclose(eig, np.linalg.eigvalsh(np.asarray(M)), rtol=1e-12, atol=1e-12)
+    assert np.all(np.diff(np.asarray(eig)) >= 0)
+    # orthonormal eigenvectors that reassemble M
+    np.testing.assert_allclose(vec.T @ vec, np.eye(M.shape[0]), atol=1e-12)
+    np.testing.assert_allclose(vec @ jnp.diag(eig) @ vec.T, M, atol=1e-11 * (1 + abs(M).max()))
 
 
 def test_indefinite_model_is_regularised_and_flagged():

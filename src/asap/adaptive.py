@@ -17,6 +17,7 @@ import numpy as np
 from asap._validation import as_vector
 from asap.controller import SAC, ControllerState
 from asap.estimation import OnlineEstimator, OnlineState
+from asap.realtime import RealtimeMixin
 
 
 class AdaptiveState(NamedTuple):
@@ -42,7 +43,7 @@ class AdaptiveCycleInfo(NamedTuple):
     estimation_skipped: jax.Array  # the sample was rejected as non-finite
 
 
-class AdaptiveSAC:
+class AdaptiveSAC(RealtimeMixin):
     """Adaptive single-action control: ``controller`` with online ``estimator``.
 
     Parameters
@@ -75,8 +76,6 @@ class AdaptiveSAC:
             )
         self.controller = controller
         self.estimator = estimator
-        self._cycle = jax.jit(self.cycle)
-        self._state: AdaptiveState | None = None
 
     @property
     def system(self):
@@ -118,10 +117,7 @@ class AdaptiveSAC:
     def step(self, t: float, x) -> np.ndarray:
         """The control to hold over ``[t, t + ts]``, after updating the estimates."""
         t, x = self.controller._check_point(t, x)
-        if self._state is None:
-            self._state = self.init_state()
-        self._state, u, _ = self._cycle(self._state, t, x)
-        return np.asarray(u)
+        return self._realtime_step(t, x)
 
     @property
     def estimate(self) -> np.ndarray:

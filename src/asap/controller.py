@@ -49,7 +49,8 @@ from asap.insertion import (
     quadratic_model,
     second_order_action,
 )
-from asap.rollout import rollout
+from asap.realtime import RealtimeMixin
+from asap.rollout import rollout_costs, tail_cost
 from asap.system import System
 
 NominalMode = Literal["zero", "last"]
@@ -155,7 +156,7 @@ class SACSettings:
     desired_sensitivity: float
 
 
-class SAC:
+class SAC(RealtimeMixin):
     """First- or second-order sequential action control of a :class:`~asap.System`.
 
     Parameters
@@ -269,8 +270,6 @@ class SAC:
             desired_sensitivity=float(desired_sensitivity),
         )
         self._plan = jax.jit(self._plan_impl)
-        self._cycle = jax.jit(self.cycle)
-        self._state: ControllerState | None = None
 
     # ------------------------------------------------------------------ pure core
     def default_nominal(self) -> jax.Array:
@@ -300,7 +299,10 @@ class SAC:
         # the nominal control u1 at each grid point (the last point keeps the last step's)
         u1 = jnp.concatenate([nominal_controls, nominal_controls[-1:]], axis=0)
 
-        xs, J0 = rollout(system, cost, theta, t0, x0, nominal_controls, dt)
+        xs, running, terminal = rollout_costs(system, cost, theta, t0, x0, nominal_controls, dt)
+        J0 = jnp.sum(running) + terminal
+        # the nominal cost from step k on: what a needle starting at k can change
+        tail0 = jnp.concatenate([jnp.cumsum(running[::-1])[::-1], jnp.zeros(1)]) + terminal
         rho, omega = adjoints(system, cost, theta, times, xs, nominal_controls, second)
         h = jax.vmap(lambda x: system.input_matrix(x, theta))(xs)  # (N+1, n, m)
         h_rho = jnp.einsum("knm,kn->km", h, rho)
@@ -361,7 +363,7 @@ class SAC:
         def candidate(n_steps, lam):
             u_raw, _ = action(k_tau, lam)
             u = jnp.clip(u_raw, lower, upper)
-            _, J = rollout(system, cost, theta, t0, x0, needle(n_steps, u), dt)
+            tail = tail_cost(system, cost, theta, t0, k_tau, xs[k_tau], needle(n_steps, u), dt)
             d1 = insertion_gradient(system, theta, xs[k_tau], u1[k_tau], u, rho[k_tau])
             predicted = lam * d1
             if second:
@@ -370,7 +372,7 @@ class SAC:
                     rho[k_tau], omega[k_tau],
                 )
                 predicted = predicted + 0.5 * lam**2 * d2
-            return u, predicted, J - J0
+            return u, predicted, tail - tail0[k_tau]
 
         # longest first; stop at the first that improves (most cycles need one rollout)
         K = len(s.duration_steps)
@@ -487,10 +489,7 @@ class SAC:
         For a user's own real-time loop: call once per sampling period.
         """
         t, x = self._check_point(t, x)
-        if self._state is None:
-            self._state = self.init_state()
-        self._state, u, _ = self._cycle(self._state, t, x)
-        return np.asarray(u)
+        return self._realtime_step(t, x)
 
     def reset(self, theta=None) -> None:
         """Forget the last control; optionally set the model parameters."""

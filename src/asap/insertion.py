@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from asap._linalg import matvec, transpose_times
 from asap.cost import Cost
 from asap.system import System
 
@@ -61,6 +62,25 @@ def quadratic_model(system: System, cost: Cost, theta, t, x, u1, rho, omega):
     return 0.5 * (gamma + gamma.T), delta
 
 
+def symmetric_eigen(M: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Eigenvalues (ascending) and eigenvectors (columns) of a symmetric matrix.
+
+    Closed forms for one and two inputs, the common cases: a LAPACK call per grid
+    point costs more than the rest of the schedule there.
+    """
+    m = M.shape[0]
+    if m == 1:
+        return M[0], jnp.ones((1, 1), M.dtype)
+    if m == 2:
+        a, b, c = M[0, 0], M[0, 1], M[1, 1]
+        mean, radius = 0.5 * (a + c), jnp.hypot(0.5 * (a - c), b)
+        angle = 0.5 * jnp.arctan2(2.0 * b, a - c)  # of the larger eigenvalue's vector
+        cos, sin = jnp.cos(angle), jnp.sin(angle)
+        vec = jnp.stack([jnp.stack([-sin, cos]), jnp.stack([cos, sin])], axis=1)
+        return jnp.stack([mean - radius, mean + radius]), vec
+    return jnp.linalg.eigh(M)
+
+
 def second_order_action(gamma, delta, h_rho, R, duration):
     """Eq. (10): ``(l^2/2 Gamma + R)^-1 (l^2/2 Delta - l h^T rho)`` with ``l = duration``.
 
@@ -72,12 +92,12 @@ def second_order_action(gamma, delta, h_rho, R, duration):
     half_l2 = 0.5 * duration**2
     M = half_l2 * gamma + R
     M = 0.5 * (M + M.T)
-    eig, vec = jnp.linalg.eigh(M)
-    floor = jnp.min(jnp.linalg.eigvalsh(R))
+    eig, vec = symmetric_eigen(M)
+    floor = jnp.min(symmetric_eigen(R)[0])
     regularised = eig[0] <= 1e-9 * floor
     eig = jnp.where(eig <= 1e-9 * floor, jnp.maximum(eig, floor), eig)
     rhs = half_l2 * delta - duration * h_rho
-    u = vec @ ((vec.T @ rhs) / eig)
+    u = matvec(vec, transpose_times(vec, rhs) / eig)
     return u, regularised
 
 

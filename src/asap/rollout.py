@@ -25,17 +25,44 @@ def rollout(
     Returns ``(states (N + 1, n), cost J)`` with ``J`` the running-cost integral plus
     the terminal cost at ``t0 + N dt``, eq. (3).
     """
+    states, running, terminal = rollout_costs(system, cost, theta, t0, x0, controls, dt)
+    return states, jnp.sum(running) + terminal
+
+
+def rollout_costs(system, cost, theta, t0, x0, controls, dt):
+    """:func:`rollout` with the cost split: ``(states, running (N,), terminal)``.
+
+    ``running[k]`` is the running cost accrued over step ``k``.
+    """
     step = step_map(system, cost, theta, dt)
 
-    def body(carry, k):
-        x, j = carry
+    def body(x, k):
         x_next, dj = step(x, t0 + k * dt, controls[k])
-        return (x_next, j + dj), x_next
+        return x_next, (x_next, dj)
 
     steps = controls.shape[0]
-    (x_f, j), xs = jax.lax.scan(body, (x0, jnp.zeros((), x0.dtype)), jnp.arange(steps))
+    x_f, (xs, running) = jax.lax.scan(body, x0, jnp.arange(steps))
     states = jnp.concatenate([x0[None], xs], axis=0)
-    return states, j + cost.terminal_cost(x_f, t0 + steps * dt)
+    return states, running, cost.terminal_cost(x_f, t0 + steps * dt)
+
+
+def tail_cost(system, cost, theta, t0, k0, x_k0, controls, dt) -> jax.Array:
+    """The cost (3) accrued from step ``k0`` on, starting from ``x_k0`` at ``t0 + k0 dt``.
+
+    ``k0`` may be traced: the loop runs only the ``N - k0`` steps that a change of the
+    control from step ``k0`` on can affect (a needle at tau leaves the trajectory
+    before tau as it was), which is what makes a candidate action cheap to simulate.
+    """
+    step = step_map(system, cost, theta, dt)
+    steps = controls.shape[0]
+
+    def body(k, carry):
+        x, j = carry
+        x_next, dj = step(x, t0 + k * dt, controls[k])
+        return x_next, j + dj
+
+    x_f, j = jax.lax.fori_loop(k0, steps, body, (x_k0, jnp.zeros((), x_k0.dtype)))
+    return j + cost.terminal_cost(x_f, t0 + steps * dt)
 
 
 def rollout_cost(system, cost, theta, t0, x0, controls, dt) -> jax.Array:

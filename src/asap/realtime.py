@@ -1,0 +1,101 @@
+"""The real-time interface: one controller cycle per call, with the least call overhead.
+
+A controller's state is a pytree (the adaptive one has about twenty arrays: the
+committed controls, the estimates, covariances and filter states). Every leaf passed
+into and out of a compiled function costs a fixed dispatch time, on this kind of
+machine about as much as the estimator's arithmetic; with twenty leaves the call cost
+more than the cycle's work. :class:`StatePacker` keeps the state between calls as
+**one** float64 vector, unpacked and repacked inside the compiled cycle, so a call
+passes three arrays in and two out whatever the state holds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class StatePacker:
+    """Flatten a pytree of arrays into one float64 vector and back, with a fixed layout.
+
+    Integer and boolean leaves round-trip exactly (integers up to 2**53).
+    """
+
+    def __init__(self, template: Any) -> None:
+        leaves, self.treedef = jax.tree_util.tree_flatten(template)
+        self.shapes = [tuple(np.shape(leaf)) for leaf in leaves]
+        self.dtypes = [jnp.asarray(leaf).dtype for leaf in leaves]
+        self.sizes = [int(np.prod(s, dtype=int)) for s in self.shapes]
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+
+    @property
+    def size(self) -> int:
+        return int(self.offsets[-1])
+
+    def pack(self, tree: Any) -> jax.Array:
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        if treedef != self.treedef:
+            raise ValueError(f"state has structure {treedef}, expected {self.treedef}")
+        return jnp.concatenate(
+            [jnp.ravel(jnp.asarray(leaf)).astype(jnp.float64) for leaf in leaves]
+        )
+
+    def unpack(self, vector: jax.Array) -> Any:
+        leaves = [
+            vector[o : o + n].reshape(shape).astype(dtype)
+            for o, n, shape, dtype in zip(
+                self.offsets[:-1], self.sizes, self.shapes, self.dtypes, strict=True
+            )
+        ]
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
+class RealtimeMixin:
+    """``step(t, x)`` for a controller with ``init_state()`` and a pure ``cycle``.
+
+    The controller's state lives in ``self._packed`` (one vector); ``self._state``
+    reads and writes it as the pytree.
+    """
+
+    _packed: jax.Array | None = None
+    _packer: StatePacker | None = None
+    _packed_cycle = None
+
+    def _realtime(self):
+        """The packer and the compiled packed cycle, built once per controller."""
+        if self._packer is None:
+            packer = StatePacker(self.init_state())
+
+            def cycle(vector, t, x):
+                state, u, _ = self.cycle(packer.unpack(vector), t, x)
+                return packer.pack(state), u
+
+            self._packer = packer
+            self._packed_cycle = jax.jit(cycle)
+        return self._packer, self._packed_cycle
+
+    @property
+    def _state(self):
+        if self._packed is None:
+            return None
+        return self._realtime()[0].unpack(self._packed)
+
+    @_state.setter
+    def _state(self, value) -> None:
+        self._packed = None if value is None else self._realtime()[0].pack(value)
+
+    def packed_cycle(self):
+        """``(cycle, state)``: the compiled ``(vector, t, x) -> (vector, u)`` and the
+        current (or initial) state as its vector, for a user's own loop or a timer."""
+        packer, cycle = self._realtime()
+        if self._packed is None:
+            self._packed = packer.pack(self.init_state())
+        return cycle, self._packed
+
+    def _realtime_step(self, t: jax.Array, x: jax.Array) -> np.ndarray:
+        cycle, vector = self.packed_cycle()
+        self._packed, u = cycle(vector, t, x)
+        return np.asarray(u)

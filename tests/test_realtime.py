@@ -1,0 +1,53 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import asap
+from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
+from asap.models import cart_pendulum
+from asap.realtime import StatePacker
+from asap.studies.cart_pendulum import HORIZON, TS, R, swing_up_cost
+
+
+def test_state_packer_round_trips_every_dtype():
+    tree = {
+        "a": jnp.arange(6.0).reshape(2, 3),
+        "count": jnp.asarray(2**40 + 3, dtype=jnp.int64),
+        "flags": jnp.array([True, False, True]),
+        "nested": (jnp.asarray(-1.5), jnp.zeros((0,))),
+    }
+    packer = StatePacker(tree)
+    vector = packer.pack(tree)
+    assert vector.shape == (packer.size,) and vector.dtype == jnp.float64
+    back = packer.unpack(vector)
+    for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="structure"):
+        packer.pack({"a": tree["a"]})
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_step_through_the_packed_state_equals_the_pure_cycle(adaptive):
+    system = cart_pendulum()
+    sac = asap.SAC(system, swing_up_cost(), HORIZON, TS, order=2, R=R)
+    controller = sac
+    if adaptive:
+        lp = LinearParameterisation(system)
+        controller = asap.AdaptiveSAC(sac, OnlineEstimator(lp, DiscreteRLS(3, p0=5e4), TS))
+    theta0 = 0.7 * np.asarray(system.params)
+    controller.reset(theta0)
+    state = controller.init_state(theta0)
+    cycle = jax.jit(controller.cycle)
+    x = np.array([0.0, np.pi - 0.3, 0.0, 0.0])
+    for k in range(5):
+        t = k * TS
+        u = controller.step(t, x)
+        state, u_pure, _ = cycle(state, jnp.asarray(t), jnp.asarray(x))
+        np.testing.assert_array_equal(u, np.asarray(u_pure))
+        x = x + TS * np.array([0.1, -0.2, 0.3, 0.1])  # a made-up measurement sequence
+    for a, b in zip(
+        jax.tree_util.tree_leaves(controller._state), jax.tree_util.tree_leaves(state), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
