@@ -42,13 +42,7 @@ import numpy as np
 from asap._validation import as_positive, as_symmetric, as_vector
 from asap.adjoint import adjoints
 from asap.cost import Cost, QuadraticTrackingCost
-from asap.insertion import (
-    first_order_action,
-    insertion_gradient,
-    insertion_hessian,
-    quadratic_model,
-    second_order_action,
-)
+from asap.insertion import QuadraticModel, first_order_action, local_model, second_order_action
 from asap.realtime import RealtimeMixin
 from asap.rollout import rollout_costs, tail_cost
 from asap.system import System
@@ -76,12 +70,11 @@ class Plan(NamedTuple):
     regularised: ``(N + 1,)`` where ``lambda^2/2 Gamma + R`` was not positive definite
         and was regularised (see :func:`asap.insertion.second_order_action`).
     application_time: the chosen tau.
-    durations: ``(K,)`` the durations tried by the backtracking search.
+    durations: ``(K,)`` the durations of the backtracking search, longest first; all
+        are simulated (in one batched pass) and the longest that improves is chosen.
     candidate_values: ``(K, m)`` the saturated action value for each duration.
     predicted_cost_changes: ``(K,)`` the local model's cost change for each.
     simulated_cost_changes: ``(K,)`` the simulated cost change for each.
-    candidates_tried: ``(K,)`` which durations were simulated: the search stops at
-        the first (longest) that improves the cost; the others read 0.
     accepted: whether some duration improved the simulated cost.
     duration: the chosen lambda (0 when nothing was accepted).
     value: the chosen action value (``u1(tau)`` when nothing was accepted).
@@ -107,7 +100,6 @@ class Plan(NamedTuple):
     candidate_values: jax.Array
     predicted_cost_changes: jax.Array
     simulated_cost_changes: jax.Array
-    candidates_tried: jax.Array
     accepted: jax.Array
     duration: jax.Array
     value: jax.Array
@@ -309,9 +301,10 @@ class SAC(RealtimeMixin):
         lam_max = s.duration_steps[0] * dt
 
         if second:
-            gamma, delta = jax.vmap(
-                lambda t, x, u, r, o: quadratic_model(system, cost, theta, t, x, u, r, o)
+            model = jax.vmap(
+                lambda t, x, u, r, o: local_model(system, cost, theta, t, x, u, r, o)
             )(times, xs, u1, rho, omega)
+            gamma, delta = model.gamma, model.delta
 
             def action(k, lam):
                 return second_order_action(gamma[k], delta[k], h_rho[k], R, lam)
@@ -328,15 +321,11 @@ class SAC(RealtimeMixin):
             regularised = jnp.zeros(N + 1, dtype=bool)
 
         saturated = jnp.clip(schedule, lower, upper)
-        grad = jax.vmap(lambda x, ua, u, r: insertion_gradient(system, theta, x, ua, u, r))(
-            xs, u1, saturated, rho
-        )
+        # (6) is rho^T h (u - u1) for a control-affine model, and (8) the exact
+        # quadratic above: neither needs another pass through the dynamics
+        grad = jnp.sum(h_rho * (saturated - u1), axis=1)
         if second:
-            hess = jax.vmap(
-                lambda t, x, ua, u, r, o: insertion_hessian(
-                    system, cost, theta, t, x, ua, u, r, o
-                )
-            )(times, xs, u1, saturated, rho, omega)
+            hess = jax.vmap(QuadraticModel.__call__)(model, saturated)
         else:
             hess = jnp.zeros(N + 1)
 
@@ -364,44 +353,20 @@ class SAC(RealtimeMixin):
             u_raw, _ = action(k_tau, lam)
             u = jnp.clip(u_raw, lower, upper)
             tail = tail_cost(system, cost, theta, t0, k_tau, xs[k_tau], needle(n_steps, u), dt)
-            d1 = insertion_gradient(system, theta, xs[k_tau], u1[k_tau], u, rho[k_tau])
-            predicted = lam * d1
+            predicted = lam * jnp.sum(h_rho[k_tau] * (u - u1[k_tau]))
             if second:
-                d2 = insertion_hessian(
-                    system, cost, theta, times[k_tau], xs[k_tau], u1[k_tau], u,
-                    rho[k_tau], omega[k_tau],
-                )
-                predicted = predicted + 0.5 * lam**2 * d2
+                at_tau = jax.tree_util.tree_map(lambda a: a[k_tau], model)
+                predicted = predicted + 0.5 * lam**2 * at_tau(u)
             return u, predicted, tail - tail0[k_tau]
 
-        # longest first; stop at the first that improves (most cycles need one rollout)
-        K = len(s.duration_steps)
+        # every duration is simulated in one batched pass (a loop over candidates
+        # would repeat the sequential horizon up to K times when nothing improves);
+        # the longest that improves is chosen
+        values, predicted, simulated = jax.vmap(candidate)(steps, lams)
         threshold = -1e-12 * (1.0 + jnp.abs(J0))
-
-        def search(carry):
-            i, _, values, predicted, simulated, tried = carry
-            u, pred, sim = candidate(steps[i], lams[i])
-            return (
-                i + 1,
-                sim < threshold,
-                values.at[i].set(u),
-                predicted.at[i].set(pred),
-                simulated.at[i].set(sim),
-                tried.at[i].set(True),
-            )
-
-        carry0 = (
-            jnp.asarray(0),
-            jnp.asarray(False),
-            jnp.zeros((K, system.n_inputs)),
-            jnp.zeros(K),
-            jnp.zeros(K),
-            jnp.zeros(K, dtype=bool),
-        )
-        n_tried, accepted, values, predicted, simulated, tried = jax.lax.while_loop(
-            lambda c: (c[0] < K) & ~c[1], search, carry0
-        )
-        j = n_tried - 1
+        improves = simulated < threshold
+        accepted = jnp.any(improves)
+        j = jnp.argmax(improves)  # the first (longest) that improves
         controls = jnp.where(accepted, needle(steps[j], values[j]), nominal_controls)
         return Plan(
             times=times,
@@ -420,7 +385,6 @@ class SAC(RealtimeMixin):
             candidate_values=values,
             predicted_cost_changes=predicted,
             simulated_cost_changes=simulated,
-            candidates_tried=tried,
             accepted=accepted,
             duration=jnp.where(accepted, lams[j], 0.0),
             value=jnp.where(accepted, values[j], u1[k_tau]),

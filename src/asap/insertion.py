@@ -14,6 +14,8 @@ a misprint into the controller (the test suite checks the printed closed form to
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -50,16 +52,41 @@ def insertion_hessian(
     return df @ omega @ df + rho @ (a2f2 + a1f1 - 2.0 * a1f2) - dl @ df
 
 
-def quadratic_model(system: System, cost: Cost, theta, t, x, u1, rho, omega):
-    """``(Gamma, Delta)`` of eq. (10): (8) is ``1/2 u^T Gamma u - Delta^T u + const``."""
+class QuadraticModel(NamedTuple):
+    """(8) as a function of the action value: ``1/2 u^T gamma u - delta^T u + offset``."""
+
+    gamma: jax.Array
+    delta: jax.Array
+    offset: jax.Array
+
+    def __call__(self, u: jax.Array) -> jax.Array:
+        """d2J/dlambda2 (8) of a needle of value ``u``."""
+        return 0.5 * jnp.sum(u * matvec(self.gamma, u)) - jnp.sum(self.delta * u) + self.offset
+
+
+def local_model(system: System, cost: Cost, theta, t, x, u1, rho, omega) -> QuadraticModel:
+    """(8) at one time as an exact quadratic in ``u``, by autodiff of (8) at ``u = 0``.
+
+    ``gamma`` and ``delta`` are those of eq. (10). Evaluating the quadratic is then
+    exact for any ``u`` and needs no further derivative of the dynamics.
+    """
 
     def hess(u):
         return insertion_hessian(system, cost, theta, t, x, u1, u, rho, omega)
 
+    def gradient(u):
+        value, grad = jax.value_and_grad(hess)(u)
+        return grad, (grad, value)
+
     zero = jnp.zeros(system.n_inputs)
-    gamma = jax.hessian(hess)(zero)
-    delta = -jax.grad(hess)(zero)
-    return 0.5 * (gamma + gamma.T), delta
+    gamma, (grad0, value0) = jax.jacfwd(gradient, has_aux=True)(zero)
+    return QuadraticModel(0.5 * (gamma + gamma.T), -grad0, value0)
+
+
+def quadratic_model(system: System, cost: Cost, theta, t, x, u1, rho, omega):
+    """``(Gamma, Delta)`` of eq. (10): (8) is ``1/2 u^T Gamma u - Delta^T u + const``."""
+    model = local_model(system, cost, theta, t, x, u1, rho, omega)
+    return model.gamma, model.delta
 
 
 def symmetric_eigen(M: jax.Array) -> tuple[jax.Array, jax.Array]:
