@@ -19,7 +19,7 @@ import os
 import threading
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -520,6 +520,7 @@ def simulate_batch(
     states: Sequence[Any] | None = None,
     workers: int = 1,
     compiler_options: Mapping[str, Any] | None = None,
+    programs: MutableMapping[Any, Any] | None = None,
 ) -> list[SimulationResult]:
     """Run a batch of closed loops that share a plant and a controller structure.
 
@@ -554,6 +555,14 @@ def simulate_batch(
     compiler_options:
         XLA options for compiling the closed loop (``jax.stages.Lowered.compile``); an
         option this XLA does not know is dropped with a warning.
+    programs:
+        A mapping the caller keeps between calls, where the compiled closed loop is
+        stored keyed by the batch's shapes: a later call with the same shapes reuses it
+        and skips tracing and compiling (seconds for a large model, against
+        milliseconds for a short batch). The caller guarantees that every call given
+        the same mapping simulates the same plant, controller structure and settings,
+        cost, substeps, rate limits and compiler options (e.g. one mapping per sweep
+        configuration and SAC order).
     """
     thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
     x0s = np.atleast_2d(np.asarray(x0s, dtype=np.float64))
@@ -607,9 +616,22 @@ def simulate_batch(
         return jax.tree_util.tree_map(part, tree)
 
     compile_start = time.perf_counter()
-    lowered = jax.jit(jax.vmap(steps, in_axes=(0, None))).lower(group(carry, 0), times[:length])
-    lower_s = time.perf_counter() - compile_start
-    run = _compile(lowered, compiler_options)
+    example = group(carry, 0)
+    key = None
+    run = None
+    if programs is not None:
+        # what the compiled program depends on beyond the caller's guarantee
+        leaves, treedef = jax.tree_util.tree_flatten(example)
+        key = (treedef, tuple((a.shape, str(a.dtype)) for a in leaves), int(length))
+        run = programs.get(key)
+    reused = run is not None
+    lower_s = 0.0
+    if run is None:
+        lowered = jax.jit(jax.vmap(steps, in_axes=(0, None))).lower(example, times[:length])
+        lower_s = time.perf_counter() - compile_start
+        run = _compile(lowered, compiler_options)
+        if programs is not None:
+            programs[key] = run
     compile_s = time.perf_counter() - compile_start
 
     bar = None
@@ -656,6 +678,7 @@ def simulate_batch(
         "batch_workers": workers,
         "batch_trace_and_lower_s": lower_s,
         "batch_compile_s": compile_s,
+        "batch_program_reused": reused,
         "batch_simulate_s": per_cycle * K * B,
     }
     results = []

@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asap._linalg import take
 from asap._validation import as_positive
 from asap.estimation._parameterisation import LinearParameterisation
 
@@ -155,11 +156,10 @@ class RegressionFilter:
                 f"x must have shape ({lp.system.n_states},) and u_prev "
                 f"({lp.system.n_inputs},), got {x.shape} and {u_prev.shape}"
             )
-        rows = jnp.asarray(lp.rows)
         a = self.pole
         decay, w0, w1 = lowpass_coefficients(a, self.ts, self.hold)
         phi0, kappa0 = lp.signals(state.x_prev, u_prev, base)
-        x0, x1 = state.x_prev[rows], x[rows]
+        x0, x1 = take(state.x_prev, lp.rows), take(x, lp.rows)
         eta = decay * state.eta + w0 * x0
         zeta = decay * state.zeta + w0 * kappa0
         psi = decay * state.psi + w0 * phi0

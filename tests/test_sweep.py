@@ -1,0 +1,402 @@
+"""Batched sweeps (``asap sweep``): batching, resuming, failures, configs, Dask.
+
+The runs use a small study defined here (the ``toy`` system: three states, two inputs,
+1 s runs) so that each compiled program costs seconds, not the glider's half minute;
+the sweep reaches it through the same ``module:name`` path as ``glider`` and ``fish``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import asap
+import asap.sweep as sweep_module
+from asap.cli import main
+from asap.studies.common import StudyConfig, StudySpec
+from asap.sweep import (
+    SweepConfigError,
+    available_systems,
+    load_sweep_config,
+    parse_sweep_config,
+    plan_sweep,
+    run_sweep,
+)
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sweep.toml"
+TOY = f"{__name__}:toy"
+UNSTABLE = f"{__name__}:unstable"
+GRID = {"orders": [1], "zetas": [0.5, -0.5], "seeds": 1, "duration": 1.0, "batch_size": 5}
+"""9 runs per system (oracle; +-50 %, uniform and seed 0, adaptive and not): two
+batches of 5, the second padded with one copy."""
+TIMING_KEYS = {"cycle_ms_median"}
+
+
+# ---------------------------------------------------------------------- the toy study
+def _dynamics(x, u, theta):
+    a, b = theta
+    return jnp.array([
+        x[1] + 0.3 * x[2] * u[1],
+        -a * jnp.sin(x[0]) - 0.1 * x[1] + (1.0 + 0.5 * jnp.cos(x[0])) * u[0],
+        -b * x[2] + x[0] * u[1] + 0.2 * x[1] ** 2,
+    ])
+
+
+def _reference(t):
+    return jnp.array([0.5 * jnp.sin(t), 0.0, 0.2])
+
+
+def toy_config(*, seeds=0, orders=(1,), duration=1.0, zetas=(0.5,), **overrides):
+    config = StudyConfig(
+        study="toy", horizon=0.5, ts=0.05, duration=float(duration),
+        settle_time=0.5 * float(duration), Q_diag=(3.0, 1.0, 2.0), P_diag=(2.0, 0.5, 1.0),
+        R_diag=(1.0, 1.0), nominal="last", x0=(0.4, -0.3, 0.6), p0=1e3,
+        zetas=tuple(zetas), seeds=int(seeds), orders=tuple(orders),
+    )
+    return replace(config, **overrides) if overrides else config
+
+
+def _spec(name, params):
+    plant = asap.System(
+        _dynamics, 3, 2, params, state_names=("p", "q", "r"), input_names=("u_a", "u_b"),
+        input_bounds=(-5.0, 5.0), name=name,
+    )
+    cost = asap.QuadraticTrackingCost(np.diag([3.0, 1.0, 2.0]), np.diag([2.0, 0.5, 1.0]),
+                                      _reference)
+    return StudySpec(name=name, plant=plant, cost=cost, position=(0, 1),
+                     position_labels=("p", "q"), invert_vertical=False,
+                     param_groups=(("a, b", (0, 1)),))
+
+
+def toy_spec():
+    return _spec("toy", {"a": 2.0, "b": 0.5})
+
+
+unstable_config = toy_config
+
+
+def unstable_spec():
+    """The toy with ``r' = 1000 r``: every run overflows within its first second."""
+    return _spec("unstable", {"a": 2.0, "b": -1000.0})
+
+
+# ---------------------------------------------------------------------- helpers
+def toy_sweep(**changes) -> sweep_module.SweepConfig:
+    return parse_sweep_config({"system": TOY, **GRID, **changes})
+
+
+def assert_rows_match(a: dict, b: dict, tol: float = 1e-9) -> None:
+    """Same keys, and every number equal to ``tol`` (timings aside)."""
+    assert set(a) == set(b)
+    for key in a:
+        if key in TIMING_KEYS:
+            continue
+        x, y = a[key], b[key]
+        if isinstance(x, float) or isinstance(y, float):
+            assert x is not None and y is not None, key
+            assert math.isclose(x, y, rel_tol=tol, abs_tol=tol), (key, x, y)
+        else:
+            assert x == y, (key, x, y)
+
+
+def by_id(rows):
+    ids = [r["run_id"] for r in rows]
+    assert len(ids) == len(set(ids)), "a run appears twice"
+    return {r["run_id"]: r for r in rows}
+
+
+def count_batches(monkeypatch) -> list[list[str]]:
+    """Record the run ids of every batch that is simulated."""
+    seen: list[list[str]] = []
+    original = sweep_module.run_batch
+
+    def counting(task):
+        seen.append([r.run_id for r in task.runs])
+        return original(task)
+
+    monkeypatch.setattr(sweep_module, "run_batch", counting)
+    return seen
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The toy grid, uninterrupted, in this process."""
+    out = tmp_path_factory.mktemp("sweep_reference")
+    summary = run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+    return out, summary
+
+
+# ---------------------------------------------------------------------- the results
+def test_sweep_writes_the_studies_format(reference):
+    out, summary = reference
+    rows = json.loads((out / "metrics.json").read_text())
+    assert summary["total"] == summary["done"] == summary["ok"] == len(rows) == 9
+    assert summary["complete"] and summary["computed"] == 9 and summary["skipped"] == 0
+    required = {"run_id", "system", "controller", "variant", "zeta", "seed",
+                "rmse_position_m", "rmse_position_after_100s_m", "max_position_error_m",
+                "final_param_rel_error", "diverged", "cycle_ms_median", "status", "error"}
+    for r in rows:
+        assert required <= set(r)
+        assert r["status"] == "ok" and r["error"] is None and r["diverged"] is False
+        assert r["system"] == "toy" and r["controller"] == "sac1"
+        assert math.isfinite(r["rmse_position_m"]) and r["rmse_position_after_100s_m"] is None
+    assert [r["variant"] for r in rows].count("oracle") == 1
+    assert {(r["zeta"], r["seed"]) for r in rows if r["variant"] != "oracle"} == {
+        (0.5, None), (0.5, 0), (-0.5, None), (-0.5, 0)}
+    # the non-adaptive runs keep their parameters; the adaptive ones move theirs
+    for r in rows:
+        if r["variant"] == "non-adaptive" and r["seed"] is None:
+            assert r["final_param_rel_error"] == pytest.approx(0.5, rel=1e-12)
+    assert (out / "metrics.csv").read_text().count("\n") == 10
+    config = json.loads((out / "config.json").read_text())
+    assert len(config["runs"]) == 9 and config["systems"]["toy"]["duration"] == 1.0
+    assert len(list((out / "runs").glob("*.json"))) == 9
+    assert not list(out.rglob(".*"))  # no temporary files left behind
+    status = json.loads((out / "sweep.json").read_text())
+    assert status["complete"] and [b["size"] for b in status["batches"]] == [5, 5]
+
+
+def test_batched_and_unbatched_runs_agree(tmp_path, reference):
+    """One run per batch against the reference's five (its second batch padded with a
+    copy): the same metrics to 1e-9. (SAC's order does not enter the batching; the
+    first order compiles faster.)"""
+    one = run_sweep(toy_sweep(batch_size=1), tmp_path / "b1", workers=0, progress=False,
+                    cache_dir=None)
+    five = reference[1]
+    assert [b["size"] for b in one["batches"]] == [1] * 9
+    assert [b["size"] for b in five["batches"]] == [5, 5]
+    a, b = by_id(one["runs"]), by_id(five["runs"])
+    assert list(a) == list(b) and len(a) == 9
+    for rid in a:
+        assert_rows_match(a[rid], b[rid])
+    # the runs differ from each other: agreement is not trivially true
+    assert len({round(r["rmse_position_m"], 12) for r in one["runs"]}) > 5
+
+
+# ---------------------------------------------------------------------- resuming
+def test_a_stopped_sweep_resumes_without_redoing_or_losing_runs(tmp_path, monkeypatch,
+                                                                reference):
+    out = tmp_path / "resume"
+    original_write = sweep_module.write_run
+    written = []
+
+    def crash_after_seven(out_dir, row, sid):
+        if len(written) == 7:  # mid-way through the second batch's results
+            raise KeyboardInterrupt
+        original_write(out_dir, row, sid)
+        written.append(row["run_id"])
+
+    monkeypatch.setattr(sweep_module, "write_run", crash_after_seven)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+    monkeypatch.setattr(sweep_module, "write_run", original_write)
+    # what was done is on disk, and the aggregate says the sweep is incomplete
+    status = json.loads((out / "sweep.json").read_text())
+    assert status["done"] == 7 and status["pending"] == 2 and not status["complete"]
+    assert len(json.loads((out / "metrics.json").read_text())) == 7
+    files = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (out / "runs").iterdir()}
+    assert len(files) == 7
+
+    seen = count_batches(monkeypatch)
+    summary = run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+    missing = [r for r in by_id(reference[1]["runs"]) if r not in written]
+    assert seen == [missing]  # only the two runs that had no result, in one batch
+    assert summary["computed"] == 2 and summary["skipped"] == 7 and summary["complete"]
+    for name, (mtime, data) in files.items():  # the done runs were not rewritten
+        path = out / "runs" / name
+        assert path.stat().st_mtime_ns == mtime and path.read_bytes() == data
+    rows = by_id(json.loads((out / "metrics.json").read_text()))
+    ref = by_id(reference[1]["runs"])
+    assert list(rows) == list(ref)  # complete, in the grid's order
+    for rid in ref:
+        assert_rows_match(rows[rid], ref[rid])
+
+    # a third start finds everything done and touches no run
+    seen.clear()
+    again = run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+    assert seen == [] and again["computed"] == 0 and again["skipped"] == 9
+    assert len(list((out / "runs").iterdir())) == 9
+
+
+def test_a_grown_grid_runs_only_the_new_runs(tmp_path, monkeypatch, reference):
+    out = tmp_path / "grow"
+    shutil.copytree(reference[0], out)
+    seen = count_batches(monkeypatch)
+    summary = run_sweep(toy_sweep(seeds=[0, 1], variants=["adaptive"]), out, workers=0,
+                        progress=False, cache_dir=None)
+    new = [rid for batch in seen for rid in batch]
+    assert sorted(new) == ["toy-sac1-adaptive-z+0.5-seed1", "toy-sac1-adaptive-z-0.5-seed1"]
+    assert summary["total"] == 6 and summary["skipped"] == 4 and summary["complete"]
+
+
+def test_a_folder_with_other_settings_is_refused(tmp_path, reference):
+    out = tmp_path / "other"
+    shutil.copytree(reference[0], out)
+    with pytest.raises(SweepConfigError, match=r"other settings.*duration: 1\.0 -> 2\.0"):
+        run_sweep(toy_sweep(duration=2.0), out, workers=0, progress=False, cache_dir=None)
+    with pytest.raises(SweepConfigError, match="p0"):
+        run_sweep(toy_sweep(study={"p0": 10.0}), out, workers=0, progress=False,
+                  cache_dir=None)
+    # nothing was overwritten
+    assert len(json.loads((out / "metrics.json").read_text())) == 9
+
+
+# ---------------------------------------------------------------------- failures
+def test_failing_runs_are_recorded_and_the_others_complete(tmp_path, monkeypatch, reference):
+    out = tmp_path / "failures"
+    original = sweep_module.run_order
+
+    def failing(spec, config, order, cases, **kwargs):
+        if spec.name == "toy" and any(c.zeta == 0.5 for c in cases):
+            raise RuntimeError("injected failure")
+        return original(spec, config, order, cases, **kwargs)
+
+    monkeypatch.setattr(sweep_module, "run_order", failing)
+    config = parse_sweep_config({"system": [TOY, UNSTABLE], **GRID})
+    summary = run_sweep(config, out, workers=0, progress=False, cache_dir=None)
+    rows = by_id(json.loads((out / "metrics.json").read_text()))
+    assert len(rows) == 18 and summary["complete"]
+    toy = {k: r for k, r in rows.items() if r["system"] == "toy"}
+    unstable = {k: r for k, r in rows.items() if r["system"] == "unstable"}
+    # the first toy batch (oracle and +50 %) raised: its five runs failed with the error
+    raised = {k for k, r in toy.items() if r["status"] == "failed"}
+    assert raised == {k for k, r in toy.items() if r["zeta"] in (0.0, 0.5)} and len(raised) == 5
+    for k in raised:
+        assert toy[k]["error"] == "RuntimeError: injected failure"
+        assert toy[k]["rmse_position_m"] is None and toy[k]["diverged"] is None
+    # the other toy batch completed, with the reference's results
+    for k in set(toy) - raised:
+        assert toy[k]["status"] == "ok"
+        assert_rows_match(toy[k], by_id(reference[1]["runs"])[k])
+    # every unstable run stopped on a non-finite state, recorded with the time
+    for r in unstable.values():
+        assert r["status"] == "failed" and r["stopped_non_finite"] and r["diverged"]
+        assert r["error"].startswith("non-finite state or control at t = ")
+    assert summary["failed"] == 14 and summary["ok"] == 4
+    assert json.loads((out / "sweep.json").read_text())["failed"] == 14
+
+    # failed runs are done: a plain rerun skips them; retry_failed runs only them
+    monkeypatch.setattr(sweep_module, "run_order", original)
+    seen = count_batches(monkeypatch)
+    assert run_sweep(config, out, workers=0, progress=False, cache_dir=None)["computed"] == 0
+    assert seen == []
+    retried = run_sweep(config, out, workers=0, progress=False, cache_dir=None,
+                        retry_failed=True)
+    assert sorted(rid for batch in seen for rid in batch) == sorted(raised | set(unstable))
+    rows = by_id(retried["runs"])
+    for k in raised:
+        assert_rows_match(rows[k], by_id(reference[1]["runs"])[k])
+    assert retried["failed"] == 9 and retried["ok"] == 9
+
+
+# ---------------------------------------------------------------------- Dask
+def test_the_dask_paths_give_the_same_results(tmp_path, reference):
+    from dask.distributed import LocalCluster
+
+    ref = by_id(reference[1]["runs"])
+    local = run_sweep(toy_sweep(), tmp_path / "local", workers=1, processes=False,
+                      progress=False, cache_dir=None)
+    assert local["where"] == "local cluster of 1 worker threads" and local["computed"] == 9
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=None) as cluster:
+        remote = run_sweep(toy_sweep(), tmp_path / "remote", scheduler=cluster.scheduler_address,
+                           progress=False, cache_dir=None)
+        address = cluster.scheduler_address
+    assert remote["where"] == f"scheduler {address}" and remote["complete"]
+    for summary in (local, remote):
+        rows = by_id(summary["runs"])
+        assert list(rows) == list(ref)
+        for rid in ref:
+            assert_rows_match(rows[rid], ref[rid])
+
+
+# ---------------------------------------------------------------------- configs
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({}, "'system' is required"),
+        ({"system": 3}, "'system' must be a system name"),
+        ({"system": "nosuch"}, "no module 'asap.studies.nosuch'"),
+        ({"system": "cart-pendulum"}, "has no cart_pendulum_config"),
+        ({"system": TOY, "zeta": [0.5]}, r"unknown key\(s\) \['zeta'\]"),
+        ({"system": TOY, "orders": [3], "zetas": [0.5]}, "'orders' must be a list of SAC"),
+        ({"system": TOY, "variants": ["adaptive", "clever"], "zetas": [0.5]}, "'variants'"),
+        ({"system": TOY, "zetas": [-1.5]}, "'zetas' must be a list of numbers greater than -1"),
+        ({"system": TOY, "zetas": "0.5"}, "'zetas' must be"),
+        ({"system": TOY}, "'zetas' is required for the variants"),
+        ({"system": TOY, "zetas": [0.5], "seeds": -1}, "'seeds' must be"),
+        ({"system": TOY, "zetas": [0.5], "seeds": [1, 1]}, "'seeds' must be"),
+        ({"system": TOY, "zetas": [0.5], "uniform": False}, "nothing to run"),
+        ({"system": TOY, "zetas": [0.5], "uniform": "yes"}, "'uniform' must be true or false"),
+        ({"system": TOY, "zetas": [0.5], "duration": 0}, "'duration' must be a positive"),
+        ({"system": TOY, "zetas": [0.5], "batch_size": 2.5}, "'batch_size' must be a positive"),
+        ({"system": TOY, "zetas": [0.5], "rate_limits": [0.0, 1.0]}, "'rate_limits'"),
+        ({"system": TOY, "zetas": [0.5], "study": {"p0": "big"}}, "'study.p0' must be a number"),
+        ({"system": TOY, "zetas": [0.5], "study": {"Q_diag": 3}}, "'study.Q_diag' must be a list"),
+        ({"system": TOY, "zetas": [0.5], "study": {"colour": 1}}, "unknown study setting"),
+        ({"system": TOY, "zetas": [0.5], "study": {"duration": 3.0}},
+         "'study.duration' is a key of the sweep itself"),
+        ({"system": TOY, "zetas": [0.5], "study": {"workers": 3}}, "'study.workers' is set by"),
+    ],
+)
+def test_bad_configs_are_refused_naming_the_key(data, match):
+    with pytest.raises(SweepConfigError, match=match):
+        parse_sweep_config(data)
+
+
+def test_bad_configs_found_when_planning_and_reading(tmp_path):
+    with pytest.raises(SweepConfigError, match=r"system .*toy.*rate_limits"):
+        plan_sweep(toy_sweep(rate_limits=[1.0, 2.0, 3.0]))
+    with pytest.raises(SweepConfigError, match="unknown inputs"):
+        plan_sweep(toy_sweep(rate_limits={"thrust": 1.0}))
+    with pytest.raises(SweepConfigError, match=r"system .*toy.*must exceed ts"):
+        plan_sweep(toy_sweep(duration=0.01))  # StudyConfig's own check, named
+    bad = tmp_path / "bad.toml"
+    bad.write_text("system = 'glider'\nzetas = [0.5,\n")
+    with pytest.raises(SweepConfigError, match="not valid TOML"):
+        load_sweep_config(bad)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_sweep_config(tmp_path / "missing.toml")
+    assert main(["sweep", str(bad), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    both = plan_sweep(toy_sweep(rate_limits={"u_b": 1.0}))
+    assert both.configs[TOY].rate_limits == (math.inf, 1.0)
+
+
+def test_the_example_and_the_built_in_systems_plan():
+    config = load_sweep_config(EXAMPLE)
+    plan = plan_sweep(config)
+    ids = [r.run_id for r in plan.runs]
+    assert len(ids) == len(set(ids))
+    per_order = 1 + len(config.zetas) * (int(config.uniform) + len(config.seeds)) * 2
+    assert len(ids) == per_order * len(config.orders)
+    assert ids[0] == "glider-sac2-oracle" and "glider-sac2-adaptive-z+0.5-seed3" in ids
+    assert "glider" in available_systems()
+    for name in {"fish"} & set(available_systems()):  # the fish study, once it exists
+        fish = plan_sweep(parse_sweep_config({"system": name, "zetas": [0.9], "seeds": 2,
+                                              "variants": ["adaptive"]}))
+        assert [r.run_id for r in fish.runs] == [
+            f"{name}-sac2-adaptive-z+0.9-{t}" for t in ("uniform", "seed0", "seed1")]
+
+
+def test_the_command_line_runs_a_sweep(tmp_path, capsys, reference):
+    cfg = tmp_path / "toy.toml"
+    cfg.write_text(
+        f'system = "{TOY}"\norders = [1]\nzetas = [0.5, -0.5]\nseeds = 1\n'
+        "duration = 1.0\nbatch_size = 5\n"
+    )
+    out = tmp_path / "cli"
+    assert main(["sweep", str(cfg), "--out", str(out), "--workers", "0", "--no-progress",
+                 "--no-cache"]) == 0
+    text = capsys.readouterr().out
+    assert "9 of 9 runs done: 9 ok, 0 failed" in text
+    assert (out / "sweep.toml").read_text() == cfg.read_text()
+    rows = by_id(json.loads((out / "metrics.json").read_text()))
+    for rid, row in by_id(reference[1]["runs"]).items():
+        assert_rows_match(rows[rid], row)
