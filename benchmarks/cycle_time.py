@@ -1,63 +1,56 @@
 """Median and 95th-percentile time of one controller cycle, after compilation.
 
 Cart-pendulum swing-up settings (T = 1.2 s, ts = 1/60 s, 72 prediction steps), first
-and second order, plain and adaptive (unknown g/l, 1/l and cart damping, discrete RLS).
+and second order, plain and adaptive (unknown g/l, 1/l and cart damping, discrete RLS),
+timed in closed loop from hanging at rest with :func:`asap.benchmark.time_closed_loop`,
+the same measurement as ``asap bench`` (which times the glider and the fish).
 Run: ``python benchmarks/cycle_time.py [--json FILE] [--repeats N]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-
-import numpy as np
 
 import asap
-from asap.benchmark import time_cycle
+from asap._io import write_json
+from asap.benchmark import (
+    cycle_row,
+    format_cycles,
+    json_ready,
+    machine_info,
+    time_closed_loop,
+)
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum
-from asap.studies.cart_pendulum import HORIZON, TS, R, swing_up_cost
+from asap.studies.cart_pendulum import HORIZON, START, TS, R, swing_up_cost
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", default=None)
-    parser.add_argument("--repeats", type=int, default=500)
+    parser.add_argument("--json", default=None, help="write the rows here")
+    parser.add_argument("--repeats", type=int, default=500, help="timed cycles per row")
     args = parser.parse_args()
     system = cart_pendulum()
     cost = swing_up_cost()
-    x = np.array([2.5, 0.3, 0.1, -0.2])  # mid swing-up, actions being found
+    machine = machine_info()
     rows = []
     for order in (1, 2):
         sac = asap.SAC(system, cost, HORIZON, TS, order=order, R=R)
         lp = LinearParameterisation(system)
         estimator = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=5e4), TS)
         for adaptive, controller in ((False, sac), (True, asap.AdaptiveSAC(sac, estimator))):
-            stats = time_cycle(controller, 0.0, x, repeats=args.repeats)
-            rows.append(
-                {
-                    "system": "cart_pendulum",
-                    "order": order,
-                    "adaptive": adaptive,
-                    "horizon_s": HORIZON,
-                    "horizon_steps": sac.settings.horizon_steps,
-                    **stats,
-                }
-            )
-    print(f"{'system':14} {'order':>5} {'adaptive':>8} {'steps':>5} {'median ms':>10} "
-          f"{'p95 ms':>8} {'compile s':>9}")
-    for r in rows:
-        print(f"{r['system']:14} {r['order']:>5} {str(r['adaptive']):>8} {r['horizon_steps']:>5} "
-              f"{r['median_ms']:>10.3f} {r['p95_ms']:>8.3f} {r['compile_s']:>9.2f}")
+            # 500 cycles at 60 Hz are the whole 8.3 s swing-up: every phase is timed
+            stats = time_closed_loop(controller, system, START, args.repeats, position=(2,))
+            rows.append(cycle_row("cart_pendulum", order, adaptive, controller, stats))
+    print(format_cycles(rows))
     for order in (1, 2):
         plain, adap = (r["median_ms"] for r in rows if r["order"] == order)
         print(f"adaptive overhead, order {order}: {100 * (adap / plain - 1):+.1f} %")
-    print(f"(cores visible: {os.cpu_count()}; timings after compilation, median of "
-          f"{args.repeats} cycles)")
+    print(f"(cores: {machine['cpus']}, load average {machine['load_average_1_5_15']} at "
+          f"start; median of {args.repeats} closed-loop cycles after compilation; "
+          "'pos err m' is the cart position's prediction error)")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"cycles": rows}, fh, indent=2)
+        write_json(args.json, json_ready({"machine": machine, "cycles": rows}))
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap._validation import as_bounds, as_names, as_positive, as_symmetric, as_vector
+from asap.benchmark import strongly_typed
 from asap.cost import Cost, QuadraticTrackingCost
 from asap.estimation import OnlineEstimator
 from asap.models.glider import SPEED_EPSILON, glider_dynamics
@@ -550,11 +551,10 @@ def _shift(values: np.ndarray, blocks: Sequence[tuple[int, int]]) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- closed loop
-def _strongly_typed(tree):
-    """``tree`` without weak types: the estimator's state has weakly typed leaves in
-    some places (``init``'s counters, ``update``'s ``eps``), and a jitted function fed
-    its own output would compile again inside the timed loop."""
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.asarray(a).dtype), tree)
+# the estimator's state has weakly typed leaves in some places (``init``'s counters,
+# ``update``'s ``eps``): a jitted function fed its own output would compile again
+# inside the timed loop
+_strongly_typed = strongly_typed
 
 
 class NMPCInfo(NamedTuple):
