@@ -3,6 +3,7 @@
 import importlib
 import json
 import os
+import xml.etree.ElementTree as ET
 from functools import partial
 from pathlib import Path
 
@@ -229,6 +230,35 @@ def test_rls_reaches_its_batch_least_squares(realistic):
     assert np.all(np.diff(r["time"]) > 0)
     err = r["error_to_batch_ls"]
     assert np.all(err[-1] < 1e-6) and np.all(err[0] > 0.1)
+
+
+def test_identify_writes_the_online_rls(realistic):
+    """identify_fish also runs the discrete RLS over the fit runs (from half the batch
+    fit, P(0) = 1e8 I) and writes rls.json and its plot next to identification.json."""
+    out = realistic["out"]
+    report = json.loads((out / "rls.json").read_text())
+    assert report["settings"]["p0"] == 1e8
+    assert report["batch_fit"] == realistic["result"]["params"]
+    for name in rf.LUMPED_NAMES:
+        assert report["theta0"][name] == pytest.approx(0.5 * report["batch_fit"][name])
+    # the RLS reaches its own least squares, and that target is where it ends
+    assert max(report["final_error_to_batch_ls"]) < 1e-6
+    assert len(report["final_error_to_batch_fit"]) == 3
+    assert len(report["after_each_run"]) == len(realistic["result"]["fit_runs"])
+    final = [report["final"][k] for k in report["names"]]
+    assert report["trajectory"]["estimates"][-1] == pytest.approx(final)
+    for which in ("batch_fit", "rls_final", "theta0"):
+        assert set(report["prediction"][which]) >= {"nrmse_v1", "nrmse_v2", "nrmse_omega"}
+    # the batch fit's prediction is the one identification.json reports
+    assert report["prediction"]["batch_fit"]["nrmse_v1"] == pytest.approx(
+        realistic["result"]["summary"]["fit"]["nrmse_v1"]
+    )
+    summary = realistic["result"]["rls"]
+    assert summary["final_error_to_batch_fit"] == report["final_error_to_batch_fit"]
+    assert set(summary["files"]) == {"rls.json", "rls_convergence.png", "rls_convergence.svg"}
+    assert (out / "rls_convergence.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "rls_convergence.png").stat().st_size > 10_000
+    assert ET.parse(out / "rls_convergence.svg").getroot().tag.endswith("svg")
 
 
 def test_bounded_coordinates_round_trip():

@@ -1,4 +1,4 @@
-"""The ``asap`` command line: reproduce the studies, identify models, benchmark."""
+"""The ``asap`` command line: reproduce the studies, identify models, sweep, benchmark."""
 
 from __future__ import annotations
 
@@ -14,6 +14,18 @@ def _reproduce(args: argparse.Namespace) -> int:
 
         summary = run_cart_pendulum_study(args.out, progress=not args.no_progress)
         print(markdown_summary(summary))
+        print(f"results written to {args.out}")
+        return 0
+    if args.study == "fish":
+        if args.rate_limits is not None:
+            raise ValueError("--rate-limits applies to the glider study only")
+        from asap.studies.fish import run_fish_study
+
+        summary = run_fish_study(
+            args.out, quick=args.quick, seeds=args.seeds, orders=tuple(args.orders),
+            progress=not args.no_progress,
+        )
+        print(summary["markdown"])
         print(f"results written to {args.out}")
         return 0
     from asap.studies.glider import run_glider_study
@@ -38,6 +50,50 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    import shlex
+
+    from asap.studies.common import DEFAULT_CACHE_DIR
+    from asap.sweep import run_sweep, summary_text
+
+    cache_dir = None if args.no_cache else (args.cache_dir or DEFAULT_CACHE_DIR)
+    try:
+        summary = run_sweep(
+            args.config, args.out, workers=args.workers, scheduler=args.scheduler,
+            progress=not args.no_progress, retry_failed=args.retry_failed, cache_dir=cache_dir,
+            command=shlex.join(["asap", "sweep", args.config, "--out", args.out]),
+        )
+    except KeyboardInterrupt:
+        # every batch that came back is saved; the same command resumes from there
+        print(f"asap: interrupted; the runs done so far are in {args.out} (the same command "
+              "resumes the sweep)", file=sys.stderr)
+        return 130
+    print(summary_text(summary, args.out))
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    import shlex
+
+    from asap.benchmark import format_report, run_bench
+
+    command = ["asap", "bench", "--systems", *args.systems, "--orders", *map(str, args.orders)]
+    for flag, on in (("--quick", args.quick), ("--studies", args.studies)):
+        command += [flag] if on else []
+    for flag, value in (("--cycles", args.cycles), ("--baseline", args.baseline),
+                        ("--duration", args.duration), ("--json", args.json)):
+        command += [] if value is None else [flag, str(value)]
+    results = run_bench(
+        args.json, systems=args.systems, orders=args.orders, quick=args.quick,
+        cycles=args.cycles, studies=args.studies, baseline=args.baseline,
+        duration=args.duration, progress=not args.no_progress, command=shlex.join(command),
+    )
+    print(format_report(results))
+    if args.json:
+        print(f"results written to {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="asap", description="Adaptive single-action control: studies and tools."
@@ -45,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     rep = sub.add_parser("reproduce", help="run one of the studies and write its results")
-    rep.add_argument("study", choices=["cart-pendulum", "glider"])
+    rep.add_argument("study", choices=["cart-pendulum", "glider", "fish"])
     rep.add_argument("--out", required=True, help="output folder")
     rep.add_argument("--quick", action="store_true", help="a short version (for CI)")
     rep.add_argument(
@@ -68,6 +124,55 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--out", required=True, help="output folder")
     ident.add_argument("--no-progress", action="store_true")
     ident.set_defaults(func=_identify)
+
+    sw = sub.add_parser(
+        "sweep", help="a grid of closed-loop runs (TOML file), batched, on a Dask cluster",
+        description="Run the grid of CONFIG in batches (one compiled program per batch) on a "
+        "local Dask cluster or an existing one. Started again with the same --out, it skips "
+        "the runs already done.",
+    )
+    sw.add_argument("config", help="sweep file (TOML), e.g. examples/sweep.toml")
+    sw.add_argument("--out", required=True, help="output folder (also the resume state)")
+    sw.add_argument(
+        "--workers", type=int, default=None,
+        help="worker processes of the local cluster (default: one per core, at most 4); "
+        "0 runs in this process without Dask",
+    )
+    sw.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="use the Dask scheduler at ADDRESS (e.g. tcp://host:8786)")
+    sw.add_argument("--retry-failed", action="store_true",
+                    help="run again the runs recorded as failed")
+    sw.add_argument("--cache-dir", default=None,
+                    help="JAX's persistent compilation cache on the workers (default "
+                    "~/.cache/asap/xla, as the studies)")
+    sw.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(func=_sweep)
+
+    bench = sub.add_parser(
+        "bench", help="time controller cycles, compile times, horizon growth (and NMPC)",
+        description="Median and p95 of one controller cycle after compilation (glider and "
+        "fish, orders 1 and 2, adaptive and not), compile times, the prediction accuracy "
+        "they run at, the growth with the horizon, optionally whole studies and the NMPC "
+        "baseline; a table, and JSON with --json.",
+    )
+    bench.add_argument("--json", default=None, metavar="FILE", help="write the results here")
+    bench.add_argument("--baseline", choices=["nmpc"], default=None,
+                       help="also run the CasADi/IPOPT NMPC and second-order SAC side by side")
+    bench.add_argument("--duration", type=float, default=None, metavar="S",
+                       help="length of each NMPC scenario in s (default 60)")
+    bench.add_argument("--quick", action="store_true",
+                       help="for tests/CI: few cycles, short horizons, no studies")
+    bench.add_argument("--studies", action="store_true",
+                       help="also run the whole studies (minutes) and record their wall time")
+    bench.add_argument("--systems", nargs="+", default=["glider", "fish"],
+                       choices=["glider", "fish"], help="systems to time")
+    bench.add_argument("--orders", type=int, nargs="+", default=[1, 2], choices=[1, 2],
+                       help="SAC orders to time")
+    bench.add_argument("--cycles", type=int, default=None,
+                       help="timed cycles per configuration (default 300, quick 30)")
+    bench.add_argument("--no-progress", action="store_true", help="print only the report")
+    bench.set_defaults(func=_bench)
     return parser
 
 

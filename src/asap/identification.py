@@ -1139,6 +1139,8 @@ def identify_fish(
     max_iter: int = 100,
     fold_iter: int = 8,
     plots: bool = True,
+    rls: bool = True,
+    rls_p0: float = 1e8,
     progress: bool = True,
 ) -> dict:
     """Identify the robotic fish's lumped parameters from real runs, and score them.
@@ -1178,6 +1180,14 @@ def identify_fish(
         Step budget of each full output-error fit.
     plots:
         Write PNG plots of simulated against measured runs.
+    rls:
+        With ``out_dir``, also run the paper's discrete RLS (15)-(17) over the runs of
+        ``data_dir`` (:func:`fish_rls_convergence`, from half the batch fit) and write
+        ``rls.json`` and the plot ``rls_convergence`` (PNG and SVG): how its online
+        estimates approach the batch fit, and how well its final estimate predicts the
+        runs (see :func:`rls_report`).
+    rls_p0:
+        ``P(0) = rls_p0 I`` of that RLS (the paper's fish study uses ``1e8``).
     progress:
         Report progress on stderr.
 
@@ -1328,6 +1338,22 @@ def identify_fish(
             payload["plots"] = plot_identification(
                 out, batch, main, val_batch, val_sims.get(structures[0])
             )
+        if rls:
+            conv = fish_rls_convergence(
+                data_dir, main.params(), p0=rls_p0, pole=filter_pole, omega_a=omega_a,
+                cutoff_hz=cutoff_hz,
+            )
+            report = rls_report(conv, batch, simulator)
+            report["files"] = ["rls.json"]
+            if plots:
+                report["files"] += plot_rls(out / "rls_convergence", conv)
+            write_json_atomic(out / "rls.json", report)
+            payload["rls"] = {
+                k: report[k] for k in ("files", "final_error_to_batch_fit",
+                                       "final_error_to_batch_ls", "prediction")
+            }
+            _log(progress, "online RLS: error to the batch fit per equation "
+                 + ", ".join(f"{e:.3g}" for e in report["final_error_to_batch_fit"]))
         payload["wall_time_s"] = time.perf_counter() - started
         write_json_atomic(out / "identification.json", payload)
     else:
@@ -1337,6 +1363,122 @@ def identify_fish(
 
 
 # ============================================================================ online RLS
+def _json_float(value: float) -> float | None:
+    """JSON-safe: a non-finite figure (a diverging prediction) becomes ``None``."""
+    value = float(value)
+    return value if np.isfinite(value) else None
+
+
+def rls_report(conv: dict, batch: RunBatch, simulator: _Simulator) -> dict:
+    """What ``rls.json`` holds: the online RLS against the batch fit, in numbers.
+
+    ``conv`` is :func:`fish_rls_convergence`'s result on the runs of ``batch``. Besides
+    its settings, the three parameter sets (``batch_fit``, ``batch_ls``: the RLS's own
+    least-squares target, ``final``) and ``theta0``, it holds ``final_error_to_batch_fit``
+    and ``final_error_to_batch_ls`` (per equation (36)-(38), ``|theta - ref| / |ref|``),
+    ``after_each_run`` (those errors after each run, in the order fed) and
+    ``prediction``: the pooled NRMSE of simulated against measured runs (as in
+    ``identification.json``) for the batch fit, the final RLS estimate and ``theta0``
+    (``None`` where a simulation diverges). ``trajectory`` keeps the estimates about
+    once a second of data.
+    """
+    names = conv["names"]
+    ends = [int(i) - 1 for i in conv["run_start"][1:]] + [len(conv["time"]) - 1]
+    x0 = jnp.asarray(batch.x0)
+
+    def predict(theta: dict | Sequence[float]) -> dict:
+        th = [theta[k] for k in names] if isinstance(theta, dict) else list(theta)
+        p = jnp.asarray(np.concatenate([np.asarray(th, dtype=np.float64), [0.0, 0.0]]))
+        sim = np.asarray(simulator.simulate(p, x0))
+        pooled = score(batch, sim).pooled
+        return {k: _json_float(v) for k, v in pooled.items() if k.startswith("nrmse")}
+
+    step = max(1, int(round(1.0 / conv["settings"]["dt"])))
+    keep = np.unique(np.r_[np.arange(0, len(conv["time"]), step), ends])
+    return {
+        "description": (
+            "The paper's discrete RLS (15)-(17), P(k+1) form, m = 1 + phi^T phi, one "
+            "estimator per equation (36)-(38), fed the runs one after the other (filters "
+            "restarted per run, theta and P carried over). batch_ls is the weighted least "
+            "squares of the very regression it sees, which it must reach; batch_fit the "
+            "output-error fit of identification.json. Errors: |theta - ref| / |ref| over "
+            "each equation's lumps."
+        ),
+        "settings": conv["settings"],
+        "names": names,
+        "equations": ["v1 (36)", "v2 (37)", "omega (38)"],
+        "theta0": dict(zip(names, conv["settings"]["theta0"], strict=True)),
+        "batch_fit": conv["batch_fit"],
+        "batch_ls": conv["batch_ls"],
+        "final": conv["final"],
+        "final_error_to_batch_fit": [float(e) for e in conv["error_to_batch_fit"][-1]],
+        "final_error_to_batch_ls": [float(e) for e in conv["error_to_batch_ls"][-1]],
+        "after_each_run": [
+            {
+                "run": name,
+                "time_s": float(conv["time"][k]),
+                "error_to_batch_fit": [float(e) for e in conv["error_to_batch_fit"][k]],
+                "error_to_batch_ls": [float(e) for e in conv["error_to_batch_ls"][k]],
+            }
+            for name, k in zip(conv["runs"], ends, strict=True)
+        ],
+        "prediction": {
+            "batch_fit": predict(conv["batch_fit"]),
+            "rls_final": predict(conv["final"]),
+            "theta0": predict(conv["settings"]["theta0"]),
+        },
+        "trajectory": {
+            "time_s": [float(t) for t in conv["time"][keep]],
+            "estimates": [[float(v) for v in row] for row in conv["estimates"][keep]],
+        },
+    }
+
+
+def plot_rls(path: Path, conv: dict) -> list[str]:
+    """The online estimates against the batch fit: each lump over its batch-fit value
+    (top, one panel per equation (36)-(38)) and the relative errors to the batch fit
+    and to the RLS's own least-squares target (bottom), over the data time, with the
+    boundaries between runs. Writes PNG and SVG; returns the file names."""
+    from asap.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    t = conv["time"]
+    est = conv["estimates"]
+    names = conv["names"]
+    fit = np.array([conv["batch_fit"][k] for k in names])
+    groups = (("v1 (36)", range(0, 4)), ("v2 (37)", range(4, 8)), ("omega (38)", range(8, 11)))
+    fig, axes = plt.subplots(2, 3, figsize=(14, 6.5), sharex=True)
+    starts = t[np.asarray(conv["run_start"][1:], dtype=int)]
+    for g, (title, idx) in enumerate(groups):
+        top, bottom = axes[0, g], axes[1, g]
+        for j in idx:
+            top.plot(t, est[:, j] / fit[j], lw=0.8, label=names[j])
+        top.axhline(1.0, color="k", lw=0.6)
+        top.set_yscale("symlog", linthresh=1.0)
+        top.set_title(f"{title}: theta(t) / batch fit", loc="left", fontsize="medium")
+        top.legend(fontsize="x-small", ncol=2)
+        bottom.semilogy(t, conv["error_to_batch_fit"][:, g], lw=0.9, label="to the batch fit")
+        bottom.semilogy(t, conv["error_to_batch_ls"][:, g], lw=0.9,
+                        label="to its own least squares")
+        bottom.set_xlabel("data time, runs one after the other (s)")
+        # its own least squares is reached at the last sample (to round-off, 1e-11 or
+        # so): clipped, so that the way there stays readable
+        bottom.set_ylim(1e-3, None)
+        bottom.legend(fontsize="x-small")
+        for ax in (top, bottom):
+            for s in starts:
+                ax.axvline(s, color="0.85", lw=0.4, zorder=0)
+    axes[1, 0].set_ylabel("|theta - ref| / |ref|")
+    fig.suptitle(
+        f"online discrete RLS over the real runs (P(0) = {conv['settings']['p0']:g} I, "
+        "theta(0) = half the batch fit)", fontsize="medium"
+    )
+    fig.tight_layout()
+    written = save_figure(fig, path)
+    plt.close(fig)
+    return [p.name for p in written]
+
+
 def fish_rls_convergence(
     data_dir: str | os.PathLike,
     params: dict[str, float] | Sequence[float] | None = None,

@@ -258,6 +258,53 @@ def test_projection_is_the_closest_reachable_point_at_fixed_w2():
     np.testing.assert_allclose(rf.virtual_inputs(aa, a0), proj, atol=1e-12)
 
 
+def _max_turn_at_thrust(w1: float, grid: int = 200001) -> float:
+    """Largest ``|w2|`` reachable at thrust ``w1``, by brute force over the amplitude:
+    at ``a = alpha_a^2`` the bias that gives ``w1`` is ``sqrt((3 - 3/8 a - w1/a) / 1.5)``
+    (capped at the bias limit, infeasible where the root is imaginary)."""
+    a = np.linspace(1e-12, rf.MAX_AMPLITUDE**2, grid)
+    b2 = (3.0 - 0.375 * a - w1 / a) / 1.5
+    ok = b2 >= 0.0
+    if not np.any(ok):
+        return 0.0
+    bias = np.minimum(np.sqrt(b2[ok]), rf.MAX_BIAS)
+    # with the bias capped, w1 is only met if the cap is not binding or a is the root
+    exact = np.abs(a[ok] * (3.0 - 1.5 * bias**2 - 0.375 * a[ok]) - w1) < 1e-5
+    return float(np.max(a[ok][exact] * bias[exact])) if np.any(exact) else 0.0
+
+
+def test_projection_with_thrust_priority_keeps_w1_and_turns_as_much_as_it_allows():
+    rng = np.random.default_rng(3)
+    lo, hi = rf.virtual_input_bounds()
+    w = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), size=(40, 2))
+    proj = np.asarray(rf.project_virtual_inputs(w, priority="w1"))
+    for wi, pi in zip(w, proj, strict=True):
+        assert pi[0] == pytest.approx(np.clip(wi[0], lo[0], hi[0]), abs=1e-15)
+        limit = _max_turn_at_thrust(pi[0])
+        assert abs(pi[1]) <= limit + 2e-5
+        # w2 is kept where reachable, else moved onto the edge
+        if abs(wi[1]) <= limit - 2e-5:
+            assert pi[1] == wi[1]
+        else:
+            assert abs(pi[1]) == pytest.approx(limit, abs=2e-5)
+            # (at no thrust and at full thrust no turn is reachable at all)
+            assert limit < 1e-4 or np.sign(pi[1]) == np.sign(wi[1])
+    # reachable: the physical inputs realise it within the limits, and it is a fixed point
+    aa, a0 = (np.asarray(v) for v in rf.physical_inputs(w, priority="w1"))
+    assert np.all((aa >= 0) & (aa <= rf.MAX_AMPLITUDE + 1e-15))
+    assert np.all(np.abs(a0) <= rf.MAX_BIAS + 1e-15)
+    np.testing.assert_allclose(rf.virtual_inputs(aa, a0), proj, atol=1e-12)
+    np.testing.assert_array_equal(rf.project_virtual_inputs(proj, priority="w1"), proj)
+    np.testing.assert_allclose(rf.project_virtual_inputs(proj), proj, atol=1e-15)
+    # a turn asked for without thrust is dropped (the default keeps it and adds thrust)
+    np.testing.assert_array_equal(
+        rf.project_virtual_inputs(jnp.array([0.0, -0.1]), priority="w1"), [0.0, 0.0]
+    )
+    assert float(rf.project_virtual_inputs(jnp.array([0.0, -0.1]))[0]) > 0.2
+    with pytest.raises(ValueError, match="priority"):
+        rf.project_virtual_inputs(w, priority="w3")
+
+
 def test_bounds_are_the_tightest_box_of_the_reachable_set():
     aa, a0 = np.meshgrid(
         np.linspace(0, rf.MAX_AMPLITUDE, 61), np.linspace(-rf.MAX_BIAS, rf.MAX_BIAS, 61)

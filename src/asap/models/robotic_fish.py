@@ -345,23 +345,53 @@ def _amplitude_sq(w1: jax.Array, w2: jax.Array, lo: jax.Array, hi: jax.Array) ->
     return jnp.where(g(lo) >= 0.0, lo, 0.5 * (a_lo + a_hi))
 
 
+PRIORITIES = ("w2", "w1")
+
+
 def project_virtual_inputs(
-    w: jax.Array, max_amplitude: float = MAX_AMPLITUDE, max_bias: float = MAX_BIAS
+    w: jax.Array,
+    max_amplitude: float = MAX_AMPLITUDE,
+    max_bias: float = MAX_BIAS,
+    priority: str = "w2",
 ) -> jax.Array:
-    """The reachable virtual input closest to ``w``, keeping ``w2`` first.
+    """The reachable virtual input closest to ``w``, keeping ``w2`` (or ``w1``) first.
 
     The reachable set is the image of ``[0, A] x [-B, B]`` under :func:`virtual_inputs`.
     For each ``|w2| <= A^2 B`` its section at fixed ``w2`` is an interval of ``w1``
     (``w1`` increases with amplitude at fixed ``w2``), from the full-bias edge
     ``w1_lo = (|w2| / B) (3 - 3/2 B^2 - 3/8 |w2| / B)`` to the full-amplitude edge
-    ``w1_hi = A^2 (3 - 3/8 A^2) - 3/2 w2^2 / A^2``. The projection clips ``w2`` to
-    ``[-A^2 B, A^2 B]`` and then ``w1`` to ``[w1_lo(w2), w1_hi(w2)]``: the closest
-    reachable point that keeps the turning input ``w2`` (lexicographic: ``|dw2|``
-    first, then ``|dw1|``). A reachable ``w`` is returned unchanged. ``(..., 2)``.
+    ``w1_hi = A^2 (3 - 3/8 A^2) - 3/2 w2^2 / A^2``.
+
+    ``priority="w2"`` (default): clip ``w2`` to ``[-A^2 B, A^2 B]``, then ``w1`` to
+    ``[w1_lo(w2), w1_hi(w2)]``: the closest reachable point that keeps the turning
+    input (lexicographic: ``|dw2|`` first, then ``|dw1|``). A turn asked for without
+    thrust gets the thrust it needs.
+
+    ``priority="w1"``: clip ``w1`` to ``[0, w1_max]``, then ``w2`` to the interval
+    ``[-w2_max(w1), w2_max(w1)]`` reachable at that ``w1`` (``|dw1|`` first): the
+    thrust asked for, and as much turning as it allows. A turn asked for without thrust
+    is dropped. ``w2_max(w1)`` is on the full-bias edge, ``B s`` with ``s = alpha_a^2``
+    the smaller root of ``s (3 - 3/2 B^2) - 3/8 s^2 = w1``, up to the corner
+    ``(A, B)``, and on the full-amplitude edge, ``A sqrt((w1_max - w1) / (3/2))``,
+    beyond it.
+
+    Either way a reachable ``w`` is returned unchanged (so the map is idempotent).
+    ``(..., 2)``.
     """
+    if priority not in PRIORITIES:
+        raise ValueError(f"priority must be one of {PRIORITIES}, got {priority!r}")
     w = jnp.asarray(w)
     a_max = max_amplitude**2
     b = max_bias
+    if priority == "w1":
+        c = 3.0 - 1.5 * b * b
+        w1_max = a_max * (3.0 - 0.375 * a_max)
+        w1_corner = a_max * (c - 0.375 * a_max)
+        w1 = jnp.clip(w[..., 0], 0.0, w1_max)
+        s = (c - jnp.sqrt(jnp.maximum(c * c - 1.5 * w1, 0.0))) / 0.75
+        edge = max_amplitude * jnp.sqrt(jnp.maximum(w1_max - w1, 0.0) / 1.5)
+        w2_max = jnp.where(w1 <= w1_corner, b * s, edge)
+        return jnp.stack([w1, jnp.clip(w[..., 1], -w2_max, w2_max)], axis=-1)
     w2 = jnp.clip(w[..., 1], -a_max * b, a_max * b)
     lo = jnp.abs(w2) / b
     w1_lo = lo * (3.0 - 1.5 * b * b - 0.375 * lo)
@@ -371,18 +401,22 @@ def project_virtual_inputs(
 
 
 def physical_inputs(
-    w: jax.Array, max_amplitude: float = MAX_AMPLITUDE, max_bias: float = MAX_BIAS
+    w: jax.Array,
+    max_amplitude: float = MAX_AMPLITUDE,
+    max_bias: float = MAX_BIAS,
+    priority: str = "w2",
 ) -> tuple[jax.Array, jax.Array]:
     """Amplitude and bias ``(alpha_a, alpha_0)`` (rad) that realise virtual inputs ``w``.
 
     ``w`` is first moved to the closest reachable point by
-    :func:`project_virtual_inputs` (``w2`` clipped to its bound, then ``w1`` to the
-    interval reachable at that ``w2``), so the result always lies in
+    :func:`project_virtual_inputs` (by default ``w2`` clipped to its bound, then ``w1``
+    to the interval reachable at that ``w2``; ``priority="w1"`` the other way round),
+    so the result always lies in
     ``[0, max_amplitude] x [-max_bias, max_bias]``, and inverts :func:`virtual_inputs`
     exactly where ``w`` is reachable. At ``w = 0`` the bias is 0. Jittable; ``w`` is
     ``(..., 2)``.
     """
-    wp = project_virtual_inputs(w, max_amplitude, max_bias)
+    wp = project_virtual_inputs(w, max_amplitude, max_bias, priority)
     w1, w2 = wp[..., 0], wp[..., 1]
     lo = jnp.abs(w2) / max_bias
     hi = jnp.full_like(w1, max_amplitude**2)

@@ -91,6 +91,8 @@ class StudyConfig:
         Largest input rates (units/s, input order), or ``None`` for instant actuators.
     substeps:
         RK4 steps per sample for the plant.
+    steps_per_sample:
+        SAC's prediction steps per sample (its RK4 step is ``ts / steps_per_sample``).
     max_duration, backtracks, tau_window, tau_exponent:
         SAC's action search (see :class:`~asap.SAC`); ``max_duration`` and
         ``tau_window`` in s, ``None`` for SAC's defaults.
@@ -130,6 +132,7 @@ class StudyConfig:
     orders: tuple[int, ...] = (2,)
     rate_limits: tuple[float, ...] | None = None
     substeps: int = 10
+    steps_per_sample: int = 1
     max_duration: float | None = None
     backtracks: int = 3
     tau_window: float | None = None
@@ -196,7 +199,8 @@ class StudySpec:
     name:
         ``"glider"`` or ``"fish"`` (the ``system`` key of the metrics).
     plant:
-        The true system; its ``params`` are ``theta*``.
+        The true system; its ``params`` are ``theta*``. It need not be control-affine
+        when ``model`` is given (a plant built with ``check=False``).
     cost:
         The cost ``J_1`` of the study (its reference defines the tracking error).
     position:
@@ -205,6 +209,8 @@ class StudySpec:
         Axis labels of the two positions.
     invert_vertical:
         Draw the second position downwards (depth).
+    equal_axes:
+        Draw the paths with equal scales on both axes (the fish's circle).
     param_groups:
         ``(title, indices)`` of the parameter panels of the estimation figure.
     choices:
@@ -214,6 +220,38 @@ class StudySpec:
     estimator:
         Optional ``estimator(config) -> OnlineEstimator``; default: every parameter
         unknown, one RLS per state equation (the paper's (27)-(29)).
+    model:
+        The system SAC predicts with and the estimator parameterises (control-affine,
+        linear in the parameters, same states, inputs and parameters as ``plant``);
+        default ``plant``. The fish's model is affine in its virtual inputs, while its
+        plant can only realise the reachable ones.
+    input_map:
+        Optional jittable ``input_map(u) -> u``: the actuator, what the plant can
+        realise of a command (the fish's projection onto its reachable inputs). The
+        closed loop applies it to every command (:class:`VariantController`), so the
+        plant receives, the estimator regresses on and SAC's committed plan holds the
+        realised input; ``info["requested_control"]`` keeps the command. It should be
+        idempotent (a realisable input passes unchanged).
+    focus_zetas:
+        The error magnitudes the parameter and control figures show (the paper's Fig. 4
+        is at 50 %, its Fig. 6 at 90 %).
+    figure_numbers:
+        The paper's numbers of the path and parameter figures, used in the file names
+        (``fig3_paths_*``, ``fig4_parameter_errors_*`` for the glider).
+    oracle_starts:
+        ``(name, x0)`` pairs: extra oracle runs from other initial states, in the same
+        compiled batch, reported apart (``oracle_starts.json`` and a summary table, not
+        in ``metrics.json``): how much the oracle's tracking depends on its start.
+    extra_metrics:
+        Optional ``extra_metrics(result) -> dict``: system-specific columns of a run's
+        metrics row.
+    extra_figures:
+        Optional ``extra_figures(spec, config, records, controller, out)``: more
+        figures, written next to the common ones; returns their file stems.
+    expectation:
+        Optional ``expectation(facts, controller, rows) -> (markdown, verdicts)``, the
+        paper's claim measured; default :func:`expectation_check` (the glider's, at
+        +-50 %), titled by ``expectation_title``.
     """
 
     name: str
@@ -223,13 +261,50 @@ class StudySpec:
     position_labels: tuple[str, str]
     invert_vertical: bool
     param_groups: tuple[tuple[str, tuple[int, ...]], ...]
+    equal_axes: bool = False
     choices: str = ""
     discussion: Callable[[list[dict], StudyConfig], str] | None = None
     estimator: Callable[[StudyConfig], OnlineEstimator] | None = None
+    model: System | None = None
+    input_map: Callable[[jax.Array], jax.Array] | None = None
+    focus_zetas: tuple[float, ...] = (0.5,)
+    figure_numbers: tuple[int, int] = (3, 4)
+    oracle_starts: tuple[tuple[str, tuple[float, ...]], ...] = ()
+    extra_metrics: Callable[[SimulationResult], dict[str, Any]] | None = None
+    extra_figures: Callable[..., list[str]] | None = None
+    expectation: Callable[[list[dict], str, list[dict]], tuple[str, dict]] | None = None
+    expectation_title: str = (
+        "Expectation at +-50 % (adaptive within 1.5 x oracle, non-adaptive at least 2 x oracle)"
+    )
+
+    def __post_init__(self) -> None:
+        m = self.model
+        if m is not None and (
+            m.n_states != self.plant.n_states or m.n_inputs != self.plant.n_inputs
+            or m.n_params != self.plant.n_params
+        ):
+            raise ValueError(
+                f"model ({m.n_states} states, {m.n_inputs} inputs, {m.n_params} params) must "
+                f"match plant ({self.plant.n_states}, {self.plant.n_inputs}, "
+                f"{self.plant.n_params})"
+            )
+        if self.input_map is not None and not callable(self.input_map):
+            raise TypeError(f"input_map must be callable, got {self.input_map!r}")
+        for name, x0 in self.oracle_starts:
+            if len(x0) != self.plant.n_states:
+                raise ValueError(
+                    f"oracle_starts: start {name!r} has {len(x0)} states, the plant "
+                    f"{self.plant.n_states}"
+                )
 
     @property
     def theta_star(self) -> np.ndarray:
         return np.asarray(self.plant.params, dtype=np.float64)
+
+    @property
+    def controller_model(self) -> System:
+        """What SAC predicts with: ``model``, or the plant itself."""
+        return self.plant if self.model is None else self.model
 
 
 def default_estimator(plant: System, config: StudyConfig) -> OnlineEstimator:
@@ -240,7 +315,7 @@ def default_estimator(plant: System, config: StudyConfig) -> OnlineEstimator:
 
 
 def make_sac(spec: StudySpec, config: StudyConfig, order: int) -> SAC:
-    """The SAC controller of the study (its model is the plant's structure)."""
+    """The SAC controller of the study (its model: ``spec.controller_model``)."""
     nominal = config.nominal if isinstance(config.nominal, str) else np.asarray(config.nominal)
     kwargs: dict[str, Any] = {}
     if config.max_duration is not None:
@@ -248,13 +323,14 @@ def make_sac(spec: StudySpec, config: StudyConfig, order: int) -> SAC:
     if config.tau_window is not None:
         kwargs["tau_window"] = config.tau_window
     return SAC(
-        spec.plant,
+        spec.controller_model,
         spec.cost,
         config.horizon,
         config.ts,
         order=order,
         R=np.diag(config.R_diag),
         nominal=nominal,
+        steps_per_sample=config.steps_per_sample,
         backtracks=config.backtracks,
         tau_exponent=config.tau_exponent,
         **kwargs,
@@ -262,6 +338,15 @@ def make_sac(spec: StudySpec, config: StudyConfig, order: int) -> SAC:
 
 
 # ---------------------------------------------------------------------- the controllers
+MappedCycleInfo = NamedTuple(  # noqa: UP014 - the fields are AdaptiveCycleInfo's plus one
+    "MappedCycleInfo",
+    [(name, Any) for name in AdaptiveCycleInfo._fields] + [("requested_control", Any)],
+)
+MappedCycleInfo.__doc__ = (
+    "AdaptiveCycleInfo plus ``requested_control``: SAC's command before the input map."
+)
+
+
 class VariantState(NamedTuple):
     """The adaptive loop's state plus whether this run adapts."""
 
@@ -278,12 +363,23 @@ class VariantController:
     one program) but SAC keeps its initial parameters: the non-adaptive controller, or
     the oracle when those are ``theta*``. The tests check both against
     :class:`~asap.AdaptiveSAC` and :class:`~asap.SAC` run alone.
+
+    ``input_map`` (optional, see :class:`StudySpec`) is the actuator: the command SAC
+    chose is mapped to what the plant can realise; that is what this cycle returns,
+    what the estimator regresses on next cycle (``last_control``) and what SAC's
+    committed plan holds from now on (so its next predictions assume the inputs that
+    will really act). The command itself is kept as ``info.requested_control``.
     """
 
-    def __init__(self, adaptive: AdaptiveSAC) -> None:
+    def __init__(
+        self, adaptive: AdaptiveSAC, input_map: Callable[[jax.Array], jax.Array] | None = None
+    ) -> None:
         if not isinstance(adaptive, AdaptiveSAC):
             raise TypeError(f"adaptive must be an AdaptiveSAC, got {type(adaptive).__name__}")
+        if input_map is not None and not callable(input_map):
+            raise TypeError(f"input_map must be callable, got {input_map!r}")
         self.adaptive = adaptive
+        self.input_map = input_map
 
     @property
     def system(self) -> System:
@@ -306,13 +402,21 @@ class VariantController:
         est = a.estimator.update(inner.estimator, x, inner.controller.last_control)
         theta = jnp.where(state.adapt, a.estimator.estimate(est), inner.controller.theta)
         cstate, u, info = a.controller.cycle(inner.controller._replace(theta=theta), t, x)
-        full = AdaptiveCycleInfo(
+        extra = {}
+        if self.input_map is not None:
+            extra["requested_control"] = u
+            u = self.input_map(u)
+            cstate = cstate._replace(
+                last_control=u, planned=jax.vmap(self.input_map)(cstate.planned)
+            )
+        fields = dict(
             **info._asdict(),
             theta=theta,
             prediction_error=est.eps,
             excitation=est.excitation,
             estimation_skipped=est.skipped,
         )
+        full = MappedCycleInfo(**fields, **extra) if extra else AdaptiveCycleInfo(**fields)
         return VariantState(AdaptiveState(cstate, est), state.adapt), u, full
 
     def with_applied_control(self, state: VariantState, u) -> VariantState:
@@ -332,6 +436,8 @@ class Case:
     zeta: float
     seed: int | None  # None: uniform error (or the oracle)
     theta0: np.ndarray = field(repr=False)
+    start: str | None = None  # an oracle run from another initial state (oracle_starts)
+    x0: np.ndarray | None = field(default=None, repr=False)  # None: config.x0
 
     @property
     def pattern(self) -> str:
@@ -341,6 +447,8 @@ class Case:
 
     @property
     def label(self) -> str:
+        if self.start is not None:
+            return f"oracle_start_{self.start}"
         if self.variant == "oracle":
             return "oracle"
         tail = "uniform" if self.seed is None else f"seed{self.seed}"
@@ -381,6 +489,16 @@ def make_cases(theta_star: np.ndarray, config: StudyConfig) -> list[Case]:
     return cases
 
 
+def start_cases(spec: StudySpec) -> list[Case]:
+    """The oracle from each of ``spec.oracle_starts`` (reported apart from the study)."""
+    theta_star = spec.theta_star
+    return [
+        Case("oracle", 0.0, None, theta_star.copy(), start=name,
+             x0=np.asarray(x0, dtype=np.float64))
+        for name, x0 in spec.oracle_starts
+    ]
+
+
 # ---------------------------------------------------------------------- running
 @dataclass
 class BatchRecord:
@@ -403,27 +521,41 @@ def run_order(
     order: int,
     cases: Sequence[Case],
     progress: Callable[[int], None] | None = None,
+    cache: dict | None = None,
 ) -> BatchRecord:
-    """All cases of one SAC order in one compiled, batched closed loop."""
-    sac = make_sac(spec, config, order)
-    estimator = (
-        spec.estimator(config) if spec.estimator is not None else default_estimator(
-            spec.plant, config
+    """All cases of one SAC order in one compiled, batched closed loop.
+
+    ``cache``: a dict kept between calls with the same ``spec``, ``config`` and
+    ``order``, where the controller and the compiled closed loops are kept
+    (``programs`` of :func:`~asap.simulate_batch`): later batches of the same size
+    skip building, tracing and compiling (:mod:`asap.sweep`).
+    """
+    controller = None if cache is None else cache.get("controller")
+    if controller is None:
+        sac = make_sac(spec, config, order)
+        estimator = (
+            spec.estimator(config) if spec.estimator is not None else default_estimator(
+                spec.controller_model, config
+            )
         )
-    )
-    controller = VariantController(AdaptiveSAC(sac, estimator))
+        controller = VariantController(AdaptiveSAC(sac, estimator), input_map=spec.input_map)
+        if cache is not None:
+            cache["controller"] = controller
     states = [controller.init_state(c.theta0, adapt=c.variant == "adaptive") for c in cases]
     thetas = np.stack([c.theta0 for c in cases])
+    x0s = np.stack([
+        np.asarray(config.x0 if c.x0 is None else c.x0, dtype=np.float64) for c in cases
+    ])
     metas = [
         {"study": config.study, "order": order, "variant": c.variant, "zeta": c.zeta,
-         "seed": c.seed, "pattern": c.pattern, "label": c.label}
+         "seed": c.seed, "pattern": c.pattern, "label": c.label, "start": c.start}
         for c in cases
     ]
     start = time.perf_counter()
     results = simulate_batch(
         spec.plant,
         controller,
-        np.asarray(config.x0, dtype=np.float64),
+        x0s,
         config.duration,
         thetas,
         substeps=config.substeps,
@@ -434,6 +566,7 @@ def run_order(
         states=states,
         workers=config.workers,
         compiler_options=dict(config.compiler_options),
+        programs=None if cache is None else cache.setdefault("programs", {}),
     )
     wall = time.perf_counter() - start
     K = results[0].control.shape[0]
@@ -541,6 +674,8 @@ def run_metrics(
         f"final_rel_error_{name}": float(e)
         for name, e in zip(spec.plant.param_names, rel, strict=True)
     })
+    if spec.extra_metrics is not None:
+        row.update(spec.extra_metrics(result))
     return row
 
 
@@ -648,6 +783,23 @@ def rmse_table(rows: list[dict], config: StudyConfig, controller: str) -> tuple[
             f"{fmt(fact['mixed_non_adaptive_median_over_oracle'], 2)} |"
         )
     return "\n".join(lines), facts
+
+
+def starts_table(start_rows: list[dict], controller: str, config: StudyConfig) -> str:
+    """The oracle's RMSE from each extra initial state (``oracle_starts``)."""
+    lines = [
+        f"| start | x0 | RMSE (m) | RMSE after {config.settle_time:g} s (m) | max error (m) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in start_rows:
+        if r["controller"] != controller:
+            continue
+        x0 = ", ".join(f"{v:.4g}" for v in r["x0"])
+        lines.append(
+            f"| {r['start']} | ({x0}) | {fmt(r['rmse_position_m'])} | "
+            f"{fmt(r['rmse_position_after_settle_m'])} | {fmt(r['max_position_error_m'])} |"
+        )
+    return "\n".join(lines)
 
 
 def switching_table(rows: list[dict], spec: StudySpec, config: StudyConfig, controller: str,
@@ -771,9 +923,17 @@ def _uniform(records: dict[tuple, SimulationResult], controller: str, variant: s
     return records.get((controller, variant, round(zeta, 6), seed))
 
 
+def focus(spec: StudySpec, config: StudyConfig) -> list[float]:
+    """The zetas of ``config`` whose magnitude is one of ``spec.focus_zetas``."""
+    return [
+        z for z in config.zetas if any(math.isclose(abs(z), f) for f in spec.focus_zetas)
+    ]
+
+
 def figure_paths(spec: StudySpec, config: StudyConfig, records, controller: str, out: Path,
                  seed: int | None = None):
-    """Fig. 3: paths against the reference, adaptive and non-adaptive, one panel per zeta.
+    """Fig. 3 (Fig. 5 for the fish): paths against the reference, adaptive and
+    non-adaptive, one panel per zeta.
 
     ``seed=None``: the uniform errors (the paper's figure); otherwise that mixed-sign
     pattern. The axes show the reference's range (a run that loses the track leaves
@@ -785,7 +945,9 @@ def figure_paths(spec: StudySpec, config: StudyConfig, records, controller: str,
     zetas = list(config.zetas)
     cols = min(2, len(zetas))
     rows_ = -(-len(zetas) // cols)
-    fig, axes = plt.subplots(rows_, cols, figsize=(6.5 * cols, 3.4 * rows_), squeeze=False)
+    size = (5.0, 5.0) if spec.equal_axes else (6.5, 3.4)
+    fig, axes = plt.subplots(rows_, cols, figsize=(size[0] * cols, size[1] * rows_),
+                             squeeze=False)
     oracle = records.get((controller, "oracle", 0.0, None))
     i0, i1 = spec.position
     for ax, zeta in zip(axes.flat, zetas, strict=False):
@@ -793,8 +955,9 @@ def figure_paths(spec: StudySpec, config: StudyConfig, records, controller: str,
         if ref is not None:
             ax.plot(ref[:, i0], ref[:, i1], "k--", lw=1.0, label="reference")
             span0, span1 = np.ptp(ref[:, i0]), np.ptp(ref[:, i1])
-            lim0 = (ref[:, i0].min() - 0.05 * span0, ref[:, i0].max() + 0.05 * span0)
-            lim1 = (ref[:, i1].min() - 0.15 * span1, ref[:, i1].max() + 0.15 * span1)
+            margin0, margin1 = (0.15, 0.15) if spec.equal_axes else (0.05, 0.15)
+            lim0 = (ref[:, i0].min() - margin0 * span0, ref[:, i0].max() + margin0 * span0)
+            lim1 = (ref[:, i1].min() - margin1 * span1, ref[:, i1].max() + margin1 * span1)
         if oracle is not None:
             ax.plot(oracle.state[:, i0], oracle.state[:, i1], color="0.55", lw=0.9,
                     label="oracle")
@@ -815,6 +978,8 @@ def figure_paths(spec: StudySpec, config: StudyConfig, records, controller: str,
         if ref is not None:
             ax.set_xlim(*lim0)
             ax.set_ylim(*lim1)
+        if spec.equal_axes:
+            ax.set_aspect("equal")
         ax.set_xlabel(spec.position_labels[0])
         ax.set_ylabel(spec.position_labels[1])
         if spec.invert_vertical:
@@ -830,19 +995,21 @@ def figure_paths(spec: StudySpec, config: StudyConfig, records, controller: str,
     for ax in list(axes.flat)[len(zetas):]:
         ax.set_visible(False)
     fig.tight_layout()
-    name = f"fig3_paths_{controller}"
+    number = spec.figure_numbers[0]
+    name = f"fig{number}_paths_{controller}"
     if seed is not None:
-        name = f"fig3_paths_mixed_seed{seed}_{controller}"
+        name = f"fig{number}_paths_mixed_seed{seed}_{controller}"
     save_figure(fig, out / name)
     plt.close(fig)
 
 
 def figure_parameters(spec: StudySpec, config: StudyConfig, records, controller: str, out: Path):
-    """Fig. 4: parameter errors ``theta* - theta(t)`` of the adaptive runs at +-50 %."""
+    """Fig. 4 (Fig. 6 for the fish): parameter errors ``theta* - theta(t)`` of the adaptive
+    runs at ``+-spec.focus_zetas``."""
     from asap.plotting import pyplot, save_figure
 
     plt = pyplot()
-    zetas = [z for z in config.zetas if math.isclose(abs(z), 0.5)] or list(config.zetas)[:2]
+    zetas = focus(spec, config) or list(config.zetas)[:2]
     groups = spec.param_groups
     fig, axes = plt.subplots(len(groups), len(zetas), figsize=(6.0 * len(zetas),
                              2.6 * len(groups)), squeeze=False, sharex=True)
@@ -866,16 +1033,17 @@ def figure_parameters(spec: StudySpec, config: StudyConfig, records, controller:
             ax.legend(fontsize="x-small", ncol=3, loc="best")
         axes[-1, c].set_xlabel("time (s)")
     fig.tight_layout()
-    save_figure(fig, out / f"fig4_parameter_errors_{controller}")
+    save_figure(fig, out / f"fig{spec.figure_numbers[1]}_parameter_errors_{controller}")
     plt.close(fig)
 
 
 def figure_controls(spec: StudySpec, config: StudyConfig, records, controller: str, out: Path):
-    """Inputs over time: oracle, and adaptive and non-adaptive at +-50 % (uniform)."""
+    """Inputs over time: oracle, and adaptive and non-adaptive at ``+-spec.focus_zetas``
+    (uniform). Grey: the command before the input map or the rate limits, if any."""
     from asap.plotting import pyplot, save_figure
 
     plt = pyplot()
-    zetas = [z for z in config.zetas if math.isclose(abs(z), 0.5)] or list(config.zetas)[:1]
+    zetas = focus(spec, config) or list(config.zetas)[:1]
     picks = [("oracle", records.get((controller, "oracle", 0.0, None)))]
     for zeta in zetas:
         for variant in ("adaptive", "non-adaptive"):
@@ -886,7 +1054,7 @@ def figure_controls(spec: StudySpec, config: StudyConfig, records, controller: s
     fig, axes = plt.subplots(len(picks), len(names), figsize=(6.0 * len(names),
                              1.7 * len(picks) + 0.6), squeeze=False, sharex=True)
     for i, (label, r) in enumerate(picks):
-        commanded = r.info.get("commanded_control")
+        commanded = r.info.get("commanded_control", r.info.get("requested_control"))
         for j, name in enumerate(names):
             ax = axes[i, j]
             if commanded is not None:
@@ -953,7 +1121,7 @@ def run_study(
     cache = enable_compilation_cache(cache_dir)
     start = time.perf_counter()
     as_rate_limits(config.rate_limits, spec.plant)  # validate before compiling anything
-    cases = make_cases(spec.theta_star, config)
+    cases = make_cases(spec.theta_star, config) + start_cases(spec)
     K = int(math.floor(config.duration / config.ts + 1e-9))
     total = K * len(cases) * len(config.orders)
     bar = None
@@ -963,6 +1131,7 @@ def run_study(
         bar = tqdm(total=total, desc=f"{config.study} study", unit="cycle", unit_scale=True,
                    dynamic_ncols=True)
     rows: list[dict] = []
+    start_rows: list[dict] = []
     records: dict[tuple, SimulationResult] = {}
     timing: dict[str, Any] = {"batches": []}
     try:
@@ -977,6 +1146,12 @@ def run_study(
 
             record = run_order(spec, config, order, cases, progress=step)
             for case, result in zip(record.cases, record.results, strict=True):
+                if case.start is not None:
+                    start_rows.append(
+                        {"start": case.start, "x0": [float(v) for v in case.x0],
+                         **run_metrics(spec, config, case, result, order)}
+                    )
+                    continue
                 rows.append(run_metrics(spec, config, case, result, order))
                 if case.seed is None or case.seed == 0:
                     key = (f"sac{order}", case.variant, round(case.zeta, 6), case.seed)
@@ -998,6 +1173,7 @@ def run_study(
         if bar is not None:
             bar.close()
     rows = clean_rows(rows)
+    start_rows = clean_rows(start_rows)
     simulate_wall = time.perf_counter() - start
     # the expensive part is done: keep its numbers even if a figure fails later
     config_dict = config.to_dict()
@@ -1012,23 +1188,30 @@ def run_study(
     config_dict["cases"] = [
         {"variant": c.variant, "zeta": c.zeta, "seed": c.seed, "pattern": c.pattern,
          "theta0": [float(v) for v in c.theta0]}
-        for c in cases
+        for c in cases if c.start is None
     ]
+    if spec.oracle_starts:
+        config_dict["oracle_starts"] = {n: list(map(float, x0)) for n, x0 in spec.oracle_starts}
     write_json(out / "config.json", config_dict)
     write_json(out / "metrics.json", rows)
     write_csv(out / "metrics.csv", rows)
+    if start_rows:
+        write_json(out / "oracle_starts.json", start_rows)
 
     files = []
+    paths, params = spec.figure_numbers
     for order in config.orders:
         c = f"sac{order}"
         figure_paths(spec, config, records, c, out)
         if config.seeds:
             figure_paths(spec, config, records, c, out, seed=0)
-            files.append(f"fig3_paths_mixed_seed0_{c}")
+            files.append(f"fig{paths}_paths_mixed_seed0_{c}")
         figure_parameters(spec, config, records, c, out)
         figure_controls(spec, config, records, c, out)
         figure_errors(spec, config, records, c, out)
-        files += [f"fig3_paths_{c}", f"fig4_parameter_errors_{c}", f"controls_{c}",
+        if spec.extra_figures is not None:
+            files += spec.extra_figures(spec, config, records, c, out)
+        files += [f"fig{paths}_paths_{c}", f"fig{params}_parameter_errors_{c}", f"controls_{c}",
                   f"position_errors_{c}"]
     if save_runs:
         for (c, variant, zeta, seed), result in records.items():
@@ -1041,16 +1224,21 @@ def run_study(
     for order in config.orders:
         c = f"sac{order}"
         table, facts = rmse_table(rows, config, c)
-        check, verdicts = expectation_check(facts, c, rows)
+        check_fn = spec.expectation if spec.expectation is not None else expectation_check
+        check, verdicts = check_fn(facts, c, rows)
         facts_all[c], verdicts_all[c] = facts, verdicts
-        half = [z for z in config.zetas if math.isclose(abs(z), 0.5)] or list(config.zetas)
+        half = focus(spec, config) or list(config.zetas)
         sections.append(
             f"### {c}: position RMSE over the whole run (m)\n\n{table}\n\n"
-            f"Expectation at +-50 % (adaptive within 1.5 x oracle, non-adaptive at least 2 x "
-            f"oracle):\n\n{check or '- (no +-50 % case in this run)'}\n\n"
+            f"{spec.expectation_title}:\n\n{check or '- (no such case in this run)'}\n\n"
             f"### {c}: input switching (uniform errors)\n\n"
             f"{switching_table(rows, spec, config, c, half)}\n"
         )
+        if start_rows:
+            sections.append(
+                f"### {c}: the oracle from other initial states\n\n"
+                f"{starts_table(start_rows, c, config)}\n"
+            )
     wall = time.perf_counter() - start
     timing.update({
         "compilation_cache": cache,
@@ -1065,6 +1253,7 @@ def run_study(
     write_json(out / "timing.json", timing)
     return {
         "runs": rows,
+        "oracle_starts": start_rows,
         "facts": facts_all,
         "verdicts": verdicts_all,
         "timing": timing,
