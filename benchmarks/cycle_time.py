@@ -38,16 +38,25 @@ def main() -> None:
         sac = asap.SAC(system, cost, HORIZON, TS, order=order, R=R)
         lp = LinearParameterisation(system)
         estimator = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=5e4), TS)
-        for adaptive, controller in ((False, sac), (True, asap.AdaptiveSAC(sac, estimator))):
-            # 500 cycles at 60 Hz are the whole 8.3 s swing-up: every phase is timed
-            stats = time_closed_loop(controller, system, START, args.repeats, position=(2,))
-            rows.append(cycle_row("cart_pendulum", order, adaptive, controller, stats))
+        visited: list = []
+        pair = []
+        for adaptive, controller in ((True, asap.AdaptiveSAC(sac, estimator)), (False, sac)):
+            # 500 cycles at 60 Hz are the whole 8.3 s swing-up: every phase is timed;
+            # the plain cycle replays the adaptive run's states and estimates, so the
+            # difference is the estimation alone
+            stats = time_closed_loop(
+                controller, system, START, args.repeats, position=(2,),
+                record=visited if adaptive else None, replay=None if adaptive else visited,
+            )
+            pair.append(cycle_row("cart_pendulum", order, adaptive, controller, stats))
+        rows.extend(reversed(pair))
     print(format_cycles(rows))
     for order in (1, 2):
         plain, adap = (r["median_ms"] for r in rows if r["order"] == order)
         print(f"adaptive overhead, order {order}: {100 * (adap / plain - 1):+.1f} %")
     print(f"(cores: {machine['cpus']}, load average {machine['load_average_1_5_15']} at "
-          f"start; median of {args.repeats} closed-loop cycles after compilation; "
+          f"start; median of {args.repeats} closed-loop cycles after compilation, the plain "
+          "ones replaying the adaptive runs' states and estimates; "
           "'pos err m' is the cart position's prediction error)")
     if args.json:
         write_json(args.json, json_ready({"machine": machine, "cycles": rows}))

@@ -306,6 +306,8 @@ def time_closed_loop(
     compiler_options: Mapping[str, Any] | None = None,
     warmup: int = WARMUP_CYCLES,
     position: Sequence[int] | None = None,
+    record: list | None = None,
+    replay: Sequence | None = None,
 ) -> dict[str, Any]:
     """Compile ``controller``'s cycle, then time ``cycles`` calls of it in closed loop.
 
@@ -330,6 +332,16 @@ def time_closed_loop(
     position:
         Indices of the position states, for the prediction's position error (default
         the first two).
+    record:
+        A list that receives ``(x, theta)`` of every cycle: the measured state and the
+        parameters the controller predicted with (the estimate, if adaptive).
+    replay:
+        Another run's ``record`` (warmup included) to feed instead of the plant: the
+        measured states, and for a non-adaptive controller also the parameters, are
+        set from it before each (timed) cycle. A plain cycle replaying an adaptive
+        run then does the same work but the estimation, which is how the adaptive
+        loop's overhead is measured without a difference of trajectories or of
+        decisions in it.
 
     Returns
     -------
@@ -362,7 +374,14 @@ def time_closed_loop(
     middle = warmup + cycles // 2
     probe = None
     diverged = False
+    if replay is not None and len(replay) < total:
+        raise ValueError(f"replay must hold at least {total} states, got {len(replay)}")
+    plain = hasattr(state, "planned")  # a bare SAC state: its theta can be set
     for k in range(total):
+        if replay is not None:
+            x = jnp.asarray(replay[k][0])
+            if plain:  # untimed: the parameters the replayed controller used
+                vector = packer.pack(packer.unpack(vector)._replace(theta=replay[k][1]))
         if k == middle:
             probe = (times[k], x, packer.unpack(vector))
         start = time.perf_counter()
@@ -370,7 +389,11 @@ def time_closed_loop(
         elapsed = time.perf_counter() - start
         if k >= warmup:
             samples[k - warmup] = elapsed
-        x = step(times[k], x, u)
+        if record is not None:
+            used = _controller_state(packer.unpack(vector)).theta
+            record.append((np.asarray(x), np.asarray(used)))
+        if replay is None:
+            x = step(times[k], x, u)
         if not bool(jnp.all(jnp.isfinite(x))):
             diverged = True  # keep what was timed; a diverged loop times nonsense after
             break
@@ -485,16 +508,29 @@ def measure_configurations(
     )
     options = {**dict(config.compiler_options), **dict(extra_compiler_options or {})}
     rows = []
+    adaptive_runs: dict[int, list] = {}
     for order in orders:
-        for adapt in adaptive:
+        # adaptive first: the plain cycle replays it
+        for adapt in sorted(adaptive, reverse=True):
             if progress is not None:
                 progress(f"{bench.name}: order {order}, "
                          f"{'adaptive' if adapt else 'non-adaptive'}, T = {config.horizon:g} s")
             controller = study_controller(bench.spec, config, order, adapt)
+            # a plain cycle replays the adaptive run (its states and estimates), so
+            # that the overhead compares the same work: different trajectories or
+            # parameters would change which actions are searched and accepted
+            visited: list = []
+            replay = adaptive_runs.get(order) if not adapt else None
             stats = time_closed_loop(
                 controller, bench.spec.plant, config.x0, cycles,
                 theta=bench.spec.theta_star, substeps=config.substeps,
                 compiler_options=options, position=bench.spec.position,
+                record=visited if adapt else None, replay=replay,
+            )
+            if adapt:
+                adaptive_runs[order] = visited
+            stats["measurements"] = (
+                "replayed from the adaptive run" if replay is not None else "closed loop"
             )
             stats["compiler_options"] = options
             rows.append(cycle_row(bench.name, order, adapt, controller, stats))
