@@ -9,14 +9,13 @@ from __future__ import annotations
 import csv
 import json
 import math
-import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from study_outputs import assert_complete_outputs
 
 import asap
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
-from asap.simulation import SimulationResult
 from asap.studies.common import (
     StudyConfig,
     VariantController,
@@ -54,19 +53,11 @@ def quick_study(tmp_path_factory):
 
 def test_quick_study_writes_complete_files(quick_study):
     out, summary = quick_study
-    for name in ("metrics.json", "metrics.csv", "summary.md", "config.json", "timing.json"):
-        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    for stem in FIGURES:
-        png, svg = out / f"{stem}.png", out / f"{stem}.svg"
-        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", stem
-        assert ET.parse(svg).getroot().tag.endswith("svg"), stem
-    runs = sorted(p.name for p in (out / "runs").glob("*.npz"))
     # the oracle, and adaptive and non-adaptive for the uniform and the first mixed errors
-    assert len(runs) == 1 + 2 * 2 * len(ZETAS)
-    loaded = SimulationResult.load(out / "runs" / "sac2_oracle.npz")
-    assert loaded.state.shape == (601, 6) and loaded.meta["variant"] == "oracle"
-    assert not list(out.rglob(".*"))  # no temporary files left behind
-    assert set(summary["files"]) >= {"metrics.json", "metrics.csv", "summary.md"}
+    assert_complete_outputs(
+        out, summary, files=(), figures=FIGURES, n_runs=1 + 2 * 2 * len(ZETAS),
+        oracle_samples=601,
+    )
 
 
 def test_quick_metrics_are_well_formed(quick_study):

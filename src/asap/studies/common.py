@@ -314,6 +314,42 @@ def default_estimator(plant: System, config: StudyConfig) -> OnlineEstimator:
     return OnlineEstimator(lp, rls, ts=config.ts, pole=config.filter_pole, hold=config.filter_hold)
 
 
+def study_config(
+    study: str,
+    *,
+    quick: bool,
+    seeds: int | None,
+    duration: float | None,
+    full_duration: float,
+    quick_duration: float,
+    quick_seeds: int,
+    settle_time: float,
+    zetas: Sequence[float],
+    orders: Sequence[int],
+    overrides: dict[str, Any],
+    **fields: Any,
+) -> StudyConfig:
+    """What every study's configuration shares: full or quick length and seeds (10 mixed
+    patterns by default), settling time at most half a run, chunks, then ``overrides``
+    (any :class:`StudyConfig` field). ``fields`` are the study's own settings."""
+    if seeds is None:
+        seeds = quick_seeds if quick else 10
+    if duration is None:
+        duration = quick_duration if quick else full_duration
+    config = StudyConfig(
+        study=study,
+        duration=float(duration),
+        settle_time=min(settle_time, 0.5 * float(duration)),
+        zetas=tuple(float(z) for z in zetas),
+        seeds=int(seeds),
+        orders=tuple(int(o) for o in orders),
+        chunks=8 if quick else 20,
+        quick=bool(quick),
+        **fields,
+    )
+    return dataclasses.replace(config, **overrides) if overrides else config
+
+
 def make_sac(spec: StudySpec, config: StudyConfig, order: int) -> SAC:
     """The SAC controller of the study (its model: ``spec.controller_model``)."""
     nominal = config.nominal if isinstance(config.nominal, str) else np.asarray(config.nominal)

@@ -29,7 +29,6 @@ import importlib
 import math
 import shlex
 from collections.abc import Sequence
-from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -51,6 +50,7 @@ from asap.studies.common import (
     rmse_table,
     run_study,
     select,
+    study_config,
     zeta_label,
 )
 from asap.system import System
@@ -249,29 +249,27 @@ def fish_config(
 
     ``overrides``: any other :class:`~asap.studies.common.StudyConfig` field.
     """
-    if seeds is None:
-        seeds = QUICK_SEEDS if quick else 10
-    if duration is None:
-        duration = QUICK_DURATION if quick else DURATION
-    config = StudyConfig(
-        study="fish",
+    return study_config(
+        "fish",
+        quick=quick,
+        seeds=seeds,
+        duration=duration,
+        full_duration=DURATION,
+        quick_duration=QUICK_DURATION,
+        quick_seeds=QUICK_SEEDS,
+        settle_time=SETTLE_TIME,
+        zetas=zetas,
+        orders=orders,
+        overrides=overrides,
         horizon=HORIZON,
         ts=TS,
-        duration=float(duration),
-        settle_time=min(SETTLE_TIME, 0.5 * float(duration)),
         Q_diag=Q_DIAG,
         P_diag=P_DIAG,
         R_diag=R_DIAG,
         nominal=NOMINAL,
         x0=X0,
         p0=P0,
-        zetas=tuple(float(z) for z in zetas),
-        seeds=int(seeds),
-        orders=tuple(int(o) for o in orders),
-        chunks=8 if quick else 20,
-        quick=bool(quick),
     )
-    return replace(config, **overrides) if overrides else config
 
 
 def fish_spec(*, oracle_starts: bool = True, input_priority: str = INPUT_PRIORITY) -> StudySpec:

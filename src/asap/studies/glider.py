@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 import shlex
 from collections.abc import Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +33,7 @@ from asap.studies.common import (
     fmt,
     run_study,
     select,
+    study_config,
     zeta_label,
 )
 
@@ -116,30 +116,28 @@ def glider_config(
     **overrides: Any,
 ) -> StudyConfig:
     """The study's configuration (``quick``: 60 s runs, one mixed pattern per zeta)."""
-    if seeds is None:
-        seeds = QUICK_SEEDS if quick else 10
-    if duration is None:
-        duration = QUICK_DURATION if quick else DURATION
-    config = StudyConfig(
-        study="glider",
+    return study_config(
+        "glider",
+        quick=quick,
+        seeds=seeds,
+        duration=duration,
+        full_duration=DURATION,
+        quick_duration=QUICK_DURATION,
+        quick_seeds=QUICK_SEEDS,
+        settle_time=SETTLE_TIME,
+        zetas=zetas,
+        orders=orders,
+        overrides=overrides,
         horizon=HORIZON,
         ts=TS,
-        duration=float(duration),
-        settle_time=min(SETTLE_TIME, 0.5 * float(duration)),
         Q_diag=Q_DIAG,
         P_diag=P_DIAG,
         R_diag=R_DIAG,
         nominal=NOMINAL,
         x0=X0,
         p0=P0,
-        zetas=tuple(float(z) for z in zetas),
-        seeds=int(seeds),
-        orders=tuple(int(o) for o in orders),
         rate_limits=None if rate_limits is None else tuple(float(r) for r in rate_limits),
-        chunks=8 if quick else 20,
-        quick=bool(quick),
     )
-    return replace(config, **overrides) if overrides else config
 
 
 def glider_spec() -> StudySpec:
