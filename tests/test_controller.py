@@ -280,6 +280,23 @@ def test_plan_diagnostics_have_documented_shapes(coupled_system, coupled_cost):
         np.testing.assert_allclose(plan.controls[k], plan.value)
 
 
+def test_plan_evaluates_6_and_8_as_their_definitions(coupled_system, coupled_cost):
+    # the plan takes (6) from h^T rho and (8) from the exact quadratic model; both must
+    # equal the definitions evaluated directly at every grid point
+    controller = SAC(coupled_system, coupled_cost, 0.5, 0.05, order=2)
+    plan = controller.plan(0.0, [0.4, -0.3, 0.6])
+    theta = jnp.asarray(coupled_system.params)
+    u1 = jnp.concatenate([plan.nominal_controls, plan.nominal_controls[-1:]])
+    args = (plan.times, plan.nominal_states, u1, plan.saturated_schedule, plan.adjoint,
+            plan.second_adjoint)
+    d1 = jax.vmap(lambda t, x, ua, u, r, o: insertion_gradient(coupled_system, theta, x, ua, u, r))(
+        *args)
+    d2 = jax.vmap(lambda t, x, ua, u, r, o: insertion_hessian(
+        coupled_system, coupled_cost, theta, t, x, ua, u, r, o))(*args)
+    np.testing.assert_allclose(plan.insertion_gradient, d1, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(plan.insertion_hessian, d2, rtol=1e-9, atol=1e-9)
+
+
 def test_apply_nothing_when_no_action_improves(coupled_system):
     """At the reference with zero error and a zero-cost trajectory, nothing is applied."""
     def dyn(x, u, theta):

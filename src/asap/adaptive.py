@@ -122,9 +122,10 @@ class AdaptiveSAC(RealtimeMixin):
     @property
     def estimate(self) -> np.ndarray:
         """The current full parameter estimate."""
-        if self._state is None:
+        state = self._state
+        if state is None:
             return np.asarray(self.system.params)
-        return np.asarray(self.estimator.estimate(self._state.estimator))
+        return np.asarray(self.estimator.estimate(state.estimator))
 
     def reset(self, theta=None) -> None:
         self._state = self.init_state(theta)

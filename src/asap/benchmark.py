@@ -265,10 +265,9 @@ def compile_cycle(cycle: Callable, state, t, x, compiler_options: Mapping[str, A
     """
     cache_on = jax.config.jax_enable_compilation_cache
     jax.config.update("jax_enable_compilation_cache", False)
-    fn = cycle
     try:
         start = time.perf_counter()
-        lowered = jax.jit(fn).lower(state, t, x)
+        lowered = jax.jit(cycle).lower(state, t, x)
         traced = time.perf_counter()
         compiled = _compile(lowered, dict(compiler_options or {}))
         done = time.perf_counter()

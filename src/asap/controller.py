@@ -436,7 +436,9 @@ class SAC(RealtimeMixin):
         control elsewhere).
         """
         t, x = self._check_point(t0, x0)
-        state = self._state if self._state is not None else self.init_state()
+        state = self._state  # unpacked once: the property rebuilds the pytree
+        if state is None:
+            state = self.init_state()
         theta = state.theta if theta is None else jnp.asarray(
             as_vector("theta", theta, self.system.n_params)
         )
@@ -461,7 +463,8 @@ class SAC(RealtimeMixin):
 
     def set_params(self, theta) -> None:
         """Set the model parameters used from the next cycle on (e.g. new estimates)."""
-        if self._state is None:
-            self._state = self.init_state()
+        state = self._state
+        if state is None:
+            state = self.init_state()
         theta = jnp.asarray(as_vector("theta", theta, self.system.n_params))
-        self._state = self._state._replace(theta=theta)
+        self._state = state._replace(theta=theta)
