@@ -55,3 +55,13 @@ def put(base: jax.Array, indices, values: jax.Array) -> jax.Array:
     return jnp.stack(
         [values[position[i]] if i in position else base[i] for i in range(base.shape[0])]
     )
+
+
+def all_finite(*arrays: jax.Array) -> jax.Array:
+    """Whether every entry of every array is finite, as one reduction.
+
+    ``jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(b))`` is a reduction kernel per
+    array; over the concatenation (which fuses into the reduction) it is one.
+    """
+    flat = [jnp.ravel(jnp.asarray(a)).astype(jnp.float64) for a in arrays]
+    return jnp.all(jnp.isfinite(jnp.concatenate(flat)))

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asap._linalg import take
+from asap._linalg import all_finite, take
 from asap._validation import as_positive
 from asap.estimation._parameterisation import LinearParameterisation
 
@@ -158,26 +158,24 @@ class RegressionFilter:
             )
         a = self.pole
         decay, w0, w1 = lowpass_coefficients(a, self.ts, self.hold)
-        phi0, kappa0 = lp.signals(state.x_prev, u_prev, base)
         x0, x1 = take(state.x_prev, lp.rows), take(x, lp.rows)
-        eta = decay * state.eta + w0 * x0
-        zeta = decay * state.zeta + w0 * kappa0
-        psi = decay * state.psi + w0 * phi0
         if self.hold == "foh":
-            phi1, kappa1 = lp.signals(x, u_prev, base)
-            eta = eta + w1 * x1
-            zeta = zeta + w1 * kappa1
-            psi = psi + w1 * phi1
+            # both ends in one batched pass: half the kernels of two calls
+            phis, kappas = jax.vmap(lambda xx: lp.signals(xx, u_prev, base))(
+                jnp.stack([state.x_prev, x])
+            )
+            eta = decay * state.eta + w0 * x0 + w1 * x1
+            zeta = decay * state.zeta + w0 * kappas[0] + w1 * kappas[1]
+            psi = decay * state.psi + w0 * phis[0] + w1 * phis[1]
+        else:
+            phi0, kappa0 = lp.signals(state.x_prev, u_prev, base)
+            eta = decay * state.eta + w0 * x0
+            zeta = decay * state.zeta + w0 * kappa0
+            psi = decay * state.psi + w0 * phi0
         z = x1 - a * eta - zeta
 
-        finite_x = jnp.all(jnp.isfinite(x))
-        propagated_ok = (
-            finite_x
-            & jnp.all(jnp.isfinite(u_prev))
-            & jnp.all(jnp.isfinite(eta))
-            & jnp.all(jnp.isfinite(zeta))
-            & jnp.all(jnp.isfinite(psi))
-        )
+        finite_x = all_finite(x)
+        propagated_ok = finite_x & all_finite(u_prev, eta, zeta, psi)
         primed = state.primed
         valid = primed & propagated_ok
         prime_now = ~primed & finite_x

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asap._linalg import matvec, put, take
+from asap._linalg import all_finite, matvec, put, take
 from asap._validation import as_positive, as_vector
 from asap.estimation._filters import FilterState, RegressionFilter
 from asap.estimation._parameterisation import LinearParameterisation
@@ -272,7 +272,7 @@ class OnlineEstimator:
         eps_rows = jnp.where(ok[:, None], eps_g, jnp.nan).reshape(-1)
         eps = put(jnp.full(lp.n_rows, jnp.nan, dtype=jnp.float64), self._group_rows.reshape(-1),
                   eps_rows)
-        finite_x = jnp.all(jnp.isfinite(jnp.asarray(x, dtype=jnp.float64)))
+        finite_x = all_finite(x)
         # rejected: a non-finite measurement, or a propagation or update that failed
         skipped = ~finite_x | (state.filters.primed & ~valid) | jnp.any(bad)
         return OnlineState(
@@ -331,7 +331,7 @@ class OnlineEstimator:
 
     def estimate(self, state: OnlineState) -> jax.Array:
         """The full parameter vector: ``state.base`` with the combined estimates."""
-        theta_groups = state.rls.theta.reshape(-1)[jnp.asarray(self._flat_estimates)]
+        theta_groups = take(state.rls.theta.reshape(-1), self._flat_estimates)
         theta_u = matvec(jnp.asarray(self._combination), theta_groups)
         return self.parameterisation.full_params(theta_u, state.base)
 

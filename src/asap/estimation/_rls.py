@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asap._linalg import congruence, matmul, matvec
+from asap._linalg import all_finite, congruence, matmul, matvec
 from asap._validation import as_bounds, as_positive, as_symmetric
 
 Normaliser = Callable[[jax.Array], jax.Array]
@@ -198,13 +198,7 @@ class _RLSBase:
         if np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)):
             # Euclidean projection onto the box: the estimate never leaves it
             theta = jnp.clip(theta, lower, upper)
-        ok = (
-            jnp.all(jnp.isfinite(z))
-            & jnp.all(jnp.isfinite(phi))
-            & jnp.all(jnp.isfinite(m) & (m > 0))
-            & jnp.all(jnp.isfinite(theta))
-            & jnp.all(jnp.isfinite(P))
-        )
+        ok = all_finite(z, phi, m, theta, P) & jnp.all(m > 0)
         return theta, P, eps, ok
 
     def restrict(self, indices) -> _RLSBase:
