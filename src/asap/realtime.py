@@ -39,9 +39,17 @@ class StatePacker:
         leaves, treedef = jax.tree_util.tree_flatten(tree)
         if treedef != self.treedef:
             raise ValueError(f"state has structure {treedef}, expected {self.treedef}")
-        return jnp.concatenate(
-            [jnp.ravel(jnp.asarray(leaf)).astype(jnp.float64) for leaf in leaves]
-        )
+        # A sum of zero-padded pieces rather than a concatenate: on the CPU a
+        # concatenate is a kernel of its own that takes every piece as a separate,
+        # materialised operand (a kernel each); pads and adds fuse into one kernel
+        # with the cheap producers of the pieces (the selects that end an update).
+        total = self.size
+        vector = jnp.zeros(total, dtype=jnp.float64)
+        for leaf, offset, n in zip(leaves, self.offsets[:-1], self.sizes, strict=True):
+            if n:
+                piece = jnp.ravel(jnp.asarray(leaf)).astype(jnp.float64)
+                vector = vector + jnp.pad(piece, (int(offset), int(total - offset - n)))
+        return vector
 
     def unpack(self, vector: jax.Array) -> Any:
         leaves = [
