@@ -13,6 +13,7 @@ from asap.insertion import (
     quadratic_model,
     second_order_action,
     symmetric_eigen,
+    symmetric_solve,
 )
 from asap.models import cart_pendulum
 from asap.rollout import rollout_cost
@@ -243,6 +244,25 @@ def test_symmetric_eigen_closed_forms_agree_with_lapack(M):
     # orthonormal eigenvectors that reassemble M
     np.testing.assert_allclose(vec.T @ vec, np.eye(M.shape[0]), atol=1e-12)
     np.testing.assert_allclose(vec @ jnp.diag(eig) @ vec.T, M, atol=1e-11 * (1 + abs(M).max()))
+
+
+@pytest.mark.parametrize(
+    "M",
+    [
+        [[3.0]],
+        [[2.0, 0.7], [0.7, 1.0]],
+        [[1e-3, -0.05], [-0.05, 1e4]],
+        [[1e4, 9.99e3], [9.99e3, 1e4]],  # nearly singular
+        [[2.0, 0.2, 0.0], [0.2, 2.0, 0.1], [0.0, 0.1, 3.0]],
+    ],
+)
+def test_symmetric_solve_closed_forms_agree_with_lapack(M):
+    M = np.asarray(M)
+    b = np.linspace(-1.0, 2.0, M.shape[0])
+    x = np.asarray(symmetric_solve(jnp.asarray(M), jnp.asarray(b)))
+    expected = np.linalg.solve(M, b)
+    np.testing.assert_allclose(x, expected, rtol=1e-12 * np.linalg.cond(M), atol=1e-14)
+    np.testing.assert_allclose(M @ x, b, atol=1e-12 * np.abs(M).max() * np.abs(x).max())
 
 
 def test_indefinite_model_is_regularised_and_flagged():

@@ -135,4 +135,20 @@ def first_order_action(h_rho, u1, R, desired_sensitivity):
     the minimiser of ``1/2 (dJ/dlambda(u) - alpha_d)^2 + 1/2 u^T R u``.
     """
     lam = jnp.outer(h_rho, h_rho)
-    return jnp.linalg.solve(lam + R, lam @ u1 + h_rho * desired_sensitivity)
+    return symmetric_solve(lam + R, matvec(lam, u1) + h_rho * desired_sensitivity)
+
+
+def symmetric_solve(M: jax.Array, b: jax.Array) -> jax.Array:
+    """``M^-1 b`` for a symmetric positive definite ``M``.
+
+    Closed forms for one and two inputs, as in :func:`symmetric_eigen`: a LAPACK
+    factorisation is a library call per use, which costs more than the arithmetic.
+    """
+    m = M.shape[0]
+    if m == 1:
+        return b / M[0, 0]
+    if m == 2:
+        a, c, d = M[0, 0], M[0, 1], M[1, 1]
+        det = a * d - c * c
+        return jnp.stack([d * b[0] - c * b[1], a * b[1] - c * b[0]]) / det
+    return jnp.linalg.solve(M, b)
