@@ -3,7 +3,10 @@
 Cart-pendulum swing-up settings (T = 1.2 s, ts = 1/60 s, 72 prediction steps), first
 and second order, plain and adaptive (unknown g/l, 1/l and cart damping, discrete RLS),
 timed in closed loop from hanging at rest with :func:`asap.benchmark.time_closed_loop`,
-the same measurement as ``asap bench`` (which times the glider and the fish).
+the same measurement as ``asap bench`` (which times the glider and the fish). The
+adaptive loop's overhead is then timed on the same samples in interleaved pairs
+(:func:`asap.benchmark.paired_overhead`), which takes the machine's drift between
+separately timed runs out of the difference.
 Run: ``python benchmarks/cycle_time.py [--json FILE] [--repeats N]``.
 """
 
@@ -18,6 +21,7 @@ from asap.benchmark import (
     format_cycles,
     json_ready,
     machine_info,
+    paired_overhead,
     time_closed_loop,
 )
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
@@ -34,6 +38,7 @@ def main() -> None:
     cost = swing_up_cost()
     machine = machine_info()
     rows = []
+    overheads = {}
     for order in (1, 2):
         sac = asap.SAC(system, cost, HORIZON, TS, order=order, R=R)
         lp = LinearParameterisation(system)
@@ -50,16 +55,25 @@ def main() -> None:
             )
             pair.append(cycle_row("cart_pendulum", order, adaptive, controller, stats))
         rows.extend(reversed(pair))
+        # the same samples again, both cycles called back to back in alternating order
+        overheads[order] = paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, visited)
     print(format_cycles(rows))
     for order in (1, 2):
         plain, adap = (r["median_ms"] for r in rows if r["order"] == order)
-        print(f"adaptive overhead, order {order}: {100 * (adap / plain - 1):+.1f} %")
+        o = overheads[order]
+        print(
+            f"adaptive overhead, order {order}: interleaved pairs {100 * o['overhead']:+.1f} % "
+            f"(medians {o['adaptive_median_ms']:.3f} / {o['plain_median_ms']:.3f} ms; per-sample "
+            f"ratios {100 * o['paired_overhead']:+.1f} %; plain against its copy "
+            f"{100 * o['a_a']:+.1f} %); separate runs {100 * (adap / plain - 1):+.1f} %"
+        )
     print(f"(cores: {machine['cpus']}, load average {machine['load_average_1_5_15']} at "
           f"start; median of {args.repeats} closed-loop cycles after compilation, the plain "
           "ones replaying the adaptive runs' states and estimates; "
           "'pos err m' is the cart position's prediction error)")
     if args.json:
-        write_json(args.json, json_ready({"machine": machine, "cycles": rows}))
+        write_json(args.json, json_ready({"machine": machine, "cycles": rows,
+                                          "overhead": {str(k): v for k, v in overheads.items()}}))
 
 
 if __name__ == "__main__":

@@ -114,6 +114,35 @@ def test_baseline_side_by_side():
 
 
 # ---------------------------------------------------------------------- cheap pieces
+def test_paired_overhead_replays_the_recorded_run():
+    import asap
+    from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
+    from asap.models import cart_pendulum
+    from asap.studies.cart_pendulum import START, TS, swing_up_cost
+
+    system = cart_pendulum()
+    sac = asap.SAC(system, swing_up_cost(), 0.2, TS, order=1, R=0.1)
+    lp = LinearParameterisation(system)
+    estimator = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=5e4), TS)
+    theta0 = 1.3 * np.asarray(system.params)  # wrong start: the estimates move
+    record: list = []
+    benchmark.time_closed_loop(asap.AdaptiveSAC(sac, estimator), system, START, 10,
+                               theta=theta0, warmup=2, record=record)
+    assert len(record) == 12
+    assert np.ptp(np.stack([theta for _, theta in record]), axis=0).max() > 1e-3
+    out = benchmark.paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, record,
+                                    theta=theta0, warmup=2)
+    assert out["cycles_timed"] == 10
+    # the adaptive cycle fed the recorded states estimated what was recorded
+    assert out["estimate_mismatch"] < 1e-9
+    for key in ("adaptive_median_ms", "plain_median_ms"):
+        assert out[key] > 0.0
+    for key in ("overhead", "paired_overhead", "a_a"):
+        assert math.isfinite(out[key])
+    with pytest.raises(ValueError, match="more than warmup"):
+        benchmark.paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, record[:2], warmup=2)
+
+
 def test_linear_fit():
     fit = benchmark.linear_fit([10, 20, 40, 80], [0.3 + 0.01 * n for n in (10, 20, 40, 80)])
     assert math.isclose(fit["intercept_ms"], 0.3) and math.isclose(fit["slope_us_per_step"], 10.0)

@@ -381,6 +381,8 @@ def time_closed_loop(
             x = jnp.asarray(replay[k][0])
             if plain:  # untimed: the parameters the replayed controller used
                 vector = packer.pack(packer.unpack(vector)._replace(theta=replay[k][1]))
+            # ready before the clock starts: dispatch is asynchronous
+            vector, x = jax.block_until_ready((vector, x))
         if k == middle:
             probe = (times[k], x, packer.unpack(vector))
         start = time.perf_counter()
@@ -424,6 +426,94 @@ def time_closed_loop(
         "diverged": diverged,
         "load_average": load_average(),
         "prediction": prediction,
+    }
+
+
+def paired_overhead(
+    adaptive,
+    plain,
+    replay: Sequence,
+    *,
+    theta=None,
+    compiler_options: Mapping[str, Any] | None = None,
+    warmup: int = WARMUP_CYCLES,
+) -> dict[str, Any]:
+    """The adaptive loop's overhead, timed in interleaved pairs on the same samples.
+
+    ``replay`` is the ``record`` of an adaptive closed loop (:func:`time_closed_loop`):
+    its measured states and the estimates used at each cycle. On every recorded sample
+    three compiled cycles are called back to back, in alternating order: the adaptive
+    one, which estimates from the replayed states (it retraces its own run), the plain
+    one, and a second, separately compiled copy of the plain one. Both plain cycles
+    start from the adaptive cycle's committed plan and predict with the recorded
+    estimate, so all three do the same search and the difference is the estimation.
+    Separately timed runs are seconds apart, and on a shared machine their medians
+    drift by more than the difference being measured; in pairs the machine is the same.
+
+    Returns ``adaptive_median_ms``, ``plain_median_ms``, ``overhead`` (the ratio of the
+    medians minus 1), ``paired_overhead`` (the median of the per-sample ratios minus 1),
+    ``a_a`` (the plain cycle against its copy: the pairing's own noise),
+    ``estimate_mismatch`` (the largest difference between the estimates of the
+    replaying adaptive cycle and the recorded ones: round-off when it retraced the
+    run), ``cycles_timed`` and ``load_average``.
+    """
+    if not isinstance(warmup, int | np.integer) or warmup < 0:
+        raise ValueError(f"warmup must be a non-negative integer, got {warmup!r}")
+    if len(replay) <= warmup:
+        raise ValueError(f"replay must hold more than warmup ({warmup}) samples, got "
+                         f"{len(replay)}")
+    ts = float(adaptive.ts)
+    a_state = strongly_typed(adaptive.init_state(theta))
+    p_state = strongly_typed(plain.init_state(theta))
+    a_cycle, a_vec, a_packer = packed(adaptive, a_state)
+    p_cycle, p_vec, p_packer = packed(plain, p_state)
+    x0 = jnp.asarray(replay[0][0])
+    t0 = jnp.asarray(0.0, dtype=jnp.float64)
+    a_run = compile_cycle(a_cycle, a_vec, t0, x0, compiler_options)[0]
+    p_run = compile_cycle(p_cycle, p_vec, t0, x0, compiler_options)[0]
+    p_copy = compile_cycle(p_cycle, p_vec, t0, x0, compiler_options)[0]
+    n = len(replay) - warmup
+    samples = np.full((n, 3), np.nan)  # adaptive, plain, plain's copy
+    mismatch = 0.0
+
+    def timed(run, vector, t, x):
+        start = time.perf_counter()
+        out = jax.block_until_ready(run(vector, t, x))
+        return out, time.perf_counter() - start
+
+    for k, (x_k, theta_k) in enumerate(replay):
+        t = jnp.asarray(k * ts, dtype=jnp.float64)
+        x = jnp.asarray(x_k)
+        # the plain cycles start from the adaptive one's committed plan and predict
+        # with its estimate: the same search, whatever round-off did to earlier ones
+        sac_state = _controller_state(a_packer.unpack(a_vec))._replace(
+            theta=jnp.asarray(theta_k)
+        )
+        p_vec = q_vec = p_packer.pack(sac_state)
+        # ready before the clock starts: dispatch is asynchronous
+        p_vec, x, t = jax.block_until_ready((p_vec, x, t))
+        calls = [(0, a_run), (1, p_run), (2, p_copy)]
+        if k % 2:
+            calls.reverse()
+        for i, run in calls:
+            vector = (a_vec, p_vec, q_vec)[i]
+            (vector, _), elapsed = timed(run, vector, t, x)
+            if i == 0:
+                a_vec = vector
+                used = _controller_state(a_packer.unpack(vector)).theta
+                mismatch = max(mismatch, float(np.max(np.abs(np.asarray(used) - theta_k))))
+            if k >= warmup:
+                samples[k - warmup, i] = elapsed
+    a_ms, p_ms, q_ms = (samples[:, i] * 1e3 for i in range(3))
+    return {
+        "adaptive_median_ms": float(np.median(a_ms)),
+        "plain_median_ms": float(np.median(p_ms)),
+        "overhead": float(np.median(a_ms) / np.median(p_ms) - 1.0),
+        "paired_overhead": float(np.median(a_ms / p_ms) - 1.0),
+        "a_a": float(np.median(q_ms / p_ms) - 1.0),
+        "estimate_mismatch": mismatch,
+        "cycles_timed": int(n),
+        "load_average": load_average(),
     }
 
 
