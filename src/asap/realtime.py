@@ -30,6 +30,10 @@ class StatePacker:
         self.dtypes = [jnp.asarray(leaf).dtype for leaf in leaves]
         self.sizes = [int(np.prod(s, dtype=int)) for s in self.shapes]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+        # compiled, so that packing outside a compiled cycle (reset, set_params) is one
+        # call rather than an operation per leaf; inside one they are inlined
+        self._pack_leaves = jax.jit(self._sum_of_pieces)
+        self._unpack_leaves = jax.jit(self._pieces)
 
     @property
     def size(self) -> int:
@@ -39,6 +43,12 @@ class StatePacker:
         leaves, treedef = jax.tree_util.tree_flatten(tree)
         if treedef != self.treedef:
             raise ValueError(f"state has structure {treedef}, expected {self.treedef}")
+        return self._pack_leaves([jnp.asarray(leaf) for leaf in leaves])
+
+    def unpack(self, vector: jax.Array) -> Any:
+        return jax.tree_util.tree_unflatten(self.treedef, self._unpack_leaves(vector))
+
+    def _sum_of_pieces(self, leaves: list) -> jax.Array:
         # A sum of zero-padded pieces rather than a concatenate: on the CPU a
         # concatenate is a kernel of its own that takes every piece as a separate,
         # materialised operand (a kernel each); pads and adds fuse into one kernel
@@ -47,18 +57,17 @@ class StatePacker:
         vector = jnp.zeros(total, dtype=jnp.float64)
         for leaf, offset, n in zip(leaves, self.offsets[:-1], self.sizes, strict=True):
             if n:
-                piece = jnp.ravel(jnp.asarray(leaf)).astype(jnp.float64)
+                piece = jnp.ravel(leaf).astype(jnp.float64)
                 vector = vector + jnp.pad(piece, (int(offset), int(total - offset - n)))
         return vector
 
-    def unpack(self, vector: jax.Array) -> Any:
-        leaves = [
+    def _pieces(self, vector: jax.Array) -> list:
+        return [
             vector[o : o + n].reshape(shape).astype(dtype)
             for o, n, shape, dtype in zip(
                 self.offsets[:-1], self.sizes, self.shapes, self.dtypes, strict=True
             )
         ]
-        return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
 
 class RealtimeMixin:
