@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import asap
+from asap.compilation import jit
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum
 from asap.realtime import StatePacker
@@ -39,7 +40,7 @@ def test_step_through_the_packed_state_equals_the_pure_cycle(adaptive):
     theta0 = 0.7 * np.asarray(system.params)
     controller.reset(theta0)
     state = controller.init_state(theta0)
-    cycle = jax.jit(controller.cycle)
+    cycle = jit(controller.cycle)  # the same XLA options as step(), so bit for bit
     x = np.array([0.0, np.pi - 0.3, 0.0, 0.0])
     for k in range(5):
         t = k * TS

@@ -13,11 +13,32 @@ cost it accumulates,
 
 which is a fourth-order integration of (7) and (9) (the adjoint of a Runge-Kutta method
 is a Runge-Kutta method of the same order) and at the same time the exact gradient and
-Hessian of the predicted cost, so prediction and synthesis never disagree. All step
-derivatives are evaluated in parallel; the sequential sweeps are one matrix-vector,
-respectively two matrix-matrix products per step, which is what makes a cycle fast.
-Those products are broadcasts and sums (:mod:`asap._linalg`), which fuse, rather than
-``dot`` library calls, which on the CPU cost more than the arithmetic.
+Hessian of the predicted cost, so prediction and synthesis never disagree.
+
+The step derivatives are taken stage by stage. A step evaluates the extended field
+``E(x) = (f(x, u, theta), l(x, t))`` at the four stage points ``X_i = x + c_i dt
+K_{i-1}[:n]``, ``K_i = E(X_i)``, and returns ``x + dt sum_i b_i K_i[:n]`` and
+``j = dt sum_i b_i K_i[n]`` (:data:`~asap.integrators.RK4_NODES` ``c``,
+:data:`~asap.integrators.RK4_WEIGHTS` ``b``). Everything but the ``K_i`` is linear, so
+with ``J_i = dE/dx (X_i)``, ``(n + 1, n)``, and ``S_i = dX_i/dx``:
+
+    S_1 = I,   S_i = I + c_i dt (J_{i-1} S_{i-1})[:n],
+    (F_k; dj_k/dx) = (I; 0) + dt sum_i b_i J_i S_i
+
+and for ``s = j_k + rho_{k+1}^T x_{k+1}``, with ``w = (rho_{k+1}, 1)`` and the stage
+adjoints ``lambda_i = ds/dK_i``, ``lambda_4 = dt b_4 w``, ``lambda_i = dt b_i w + c_{i+1}
+dt (J_{i+1}^T lambda_{i+1}; 0)``,
+
+    d2s/dx2 = sum_i S_i^T (d2/dX2 lambda_i^T E)(X_i) S_i
+
+(the Hessian of a composition whose only nonlinear operations are the ``K_i``). So every
+derivative is one of a single field evaluation, taken at all ``4 N`` stage points in
+one batch: the same numbers as differentiating the whole step (the tests check them
+against it), in a fraction of the compile time, because a derivative of the field
+compiles far faster than the same derivative nested through four stages. The
+sequential sweeps are one matrix-vector, respectively two matrix-matrix products per
+step. All small products are broadcasts and sums (:mod:`asap._linalg`), which fuse,
+rather than ``dot`` library calls, which on the CPU cost more than the arithmetic.
 """
 
 from __future__ import annotations
@@ -25,21 +46,37 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from asap._linalg import congruence, transpose_times
+from asap._linalg import congruence, matmul, transpose_times
 from asap.cost import Cost
-from asap.integrators import rk4_step
+from asap.integrators import RK4_NODES, RK4_WEIGHTS, rk4_stages
 from asap.system import System
 
 
-def step_map(system: System, cost: Cost, theta, dt):
-    """One RK4 prediction step ``(x, t, u) -> (x_next, running cost accrued)``."""
+def extended_field(system: System, cost: Cost, theta):
+    """``(x, t, u) -> (f(x, u, theta), l(x, t))``: the state's rate and the running
+    cost's, integrated together so that the cost (3) has the prediction's accuracy."""
+
+    def field(x, t, u):
+        return jnp.concatenate([system.f(x, u, theta), cost.running_cost(x, t)[None]])
+
+    return field
+
+
+def step_map(system: System, cost: Cost, theta, dt, with_stages: bool = False):
+    """One RK4 prediction step ``(x, t, u) -> (x_next, running cost accrued)``.
+
+    With ``with_stages``, also the four stage points of the step, ``(4, n)``, which
+    :func:`adjoints` differentiates at.
+    """
+    field = extended_field(system, cost, theta)
 
     def step(x, t, u):
-        def field(y, tt):
-            xx = y[:-1]
-            return jnp.concatenate([system.f(xx, u, theta), cost.running_cost(xx, tt)[None]])
-
-        y = rk4_step(field, jnp.concatenate([x, jnp.zeros(1, x.dtype)]), t, dt)
+        y, stages = rk4_stages(
+            lambda yy, tt: field(yy[:-1], tt, u), jnp.concatenate([x, jnp.zeros(1, x.dtype)]),
+            t, dt,
+        )
+        if with_stages:
+            return y[:-1], y[-1], stages[:, :-1]
         return y[:-1], y[-1]
 
     return step
@@ -53,43 +90,76 @@ def adjoints(
     xs: jax.Array,
     controls: jax.Array,
     second_order: bool,
+    stages: jax.Array | None = None,
 ):
     """rho (7) and, if ``second_order``, Omega (9) on the prediction grid.
 
     ``xs`` are the nominal states on the uniform grid ``times`` (``N + 1`` points) and
-    ``controls[k]`` the nominal control held over step ``k``. Returns ``(rho, omega)``,
-    ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None`` for first order).
+    ``controls[k]`` the nominal control held over step ``k``; ``stages`` are the RK4
+    stage points of each step, ``(N, 4, n)``, as the prediction computed them
+    (:func:`asap.rollout.rollout_costs`), recomputed from ``xs`` if not given. Returns
+    ``(rho, omega)``, ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None`` for
+    first order).
     """
     dt = times[1] - times[0]
-    step = step_map(system, cost, theta, dt)
-    x_f, t_f = xs[-1], times[-1]
-    F, dj = jax.vmap(jax.jacfwd(step))(xs[:-1], times[:-1], controls)  # (N,n,n), (N,n)
+    steps, n = xs.shape[0] - 1, xs.shape[1]
+    field = extended_field(system, cost, theta)
+    if stages is None:
+        step = step_map(system, cost, theta, dt, with_stages=True)
+        stages = jax.vmap(step)(xs[:-1], times[:-1], controls)[2]
+    offsets = tuple(c * dt for c in RK4_NODES)
+    stage_times = times[:-1, None] + jnp.stack(offsets)[None, :]  # (N, 4)
+    stage_controls = jnp.broadcast_to(controls[:, None, :], (steps, 4, controls.shape[1]))
 
+    def flat(a):
+        return a.reshape((steps * 4,) + a.shape[2:])
+
+    def per_stage(a):
+        return a.reshape((steps, 4) + a.shape[1:])
+
+    points = (flat(stages), flat(stage_times), flat(stage_controls))
+    J = per_stage(jax.vmap(jax.jacfwd(field))(*points))  # (N, 4, n + 1, n)
+    eye = jnp.eye(n, dtype=xs.dtype)
+    S = [jnp.broadcast_to(eye, (steps, n, n))]
+    JS = [J[:, 0]]
+    for i in range(1, 4):
+        S.append(eye + offsets[i] * JS[-1][:, :-1, :])
+        JS.append(jax.vmap(matmul)(J[:, i], S[-1]))
+    G = dt * sum(b * js for b, js in zip(RK4_WEIGHTS, JS, strict=True))  # (N, n + 1, n)
+    F, dj = eye + G[:, :-1], G[:, -1]
+
+    x_f, t_f = xs[-1], times[-1]
     rho_f = jax.grad(cost.terminal_cost)(x_f, t_f)
 
     def rho_body(rho_next, k):
         rho = dj[k] + transpose_times(F[k], rho_next)
         return rho, rho
 
-    _, rho = jax.lax.scan(rho_body, rho_f, jnp.arange(F.shape[0]), reverse=True)
+    _, rho = jax.lax.scan(rho_body, rho_f, jnp.arange(steps), reverse=True)
     rho = jnp.concatenate([rho, rho_f[None]], axis=0)
     if not second_order:
         return rho, None
 
-    def curvature(x, t, u, rho_next):
-        def scalar(xx):
-            x_next, j = step(xx, t, u)
-            return j + rho_next @ x_next
+    w = jnp.concatenate([rho[1:], jnp.ones((steps, 1), xs.dtype)], axis=1)  # (N, n + 1)
+    lam = [None] * 4
+    lam[3] = dt * RK4_WEIGHTS[3] * w
+    for i in (2, 1, 0):
+        mu = jax.vmap(transpose_times)(J[:, i + 1], lam[i + 1])  # ds/dX_{i+1}
+        lam[i] = dt * RK4_WEIGHTS[i] * w + offsets[i + 1] * jnp.concatenate(
+            [mu, jnp.zeros((steps, 1), xs.dtype)], axis=1
+        )
 
-        return jax.hessian(scalar)(x)
+    def weighted_hessian(x, t, u, weight):
+        return jax.hessian(lambda xx: jnp.sum(weight * field(xx, t, u)))(x)
 
-    T = jax.vmap(curvature)(xs[:-1], times[:-1], controls, rho[1:])
+    H = per_stage(jax.vmap(weighted_hessian)(*points, flat(jnp.stack(lam, axis=1))))
+    T = H[:, 0] + sum(jax.vmap(congruence)(S[i], H[:, i]) for i in range(1, 4))
     omega_f = jax.hessian(cost.terminal_cost)(x_f, t_f)
 
     def omega_body(omega_next, k):
         omega = T[k] + congruence(F[k], omega_next)
         return omega, omega
 
-    _, omega = jax.lax.scan(omega_body, omega_f, jnp.arange(F.shape[0]), reverse=True)
+    _, omega = jax.lax.scan(omega_body, omega_f, jnp.arange(steps), reverse=True)
     omega = jnp.concatenate([omega, omega_f[None]], axis=0)
     return rho, 0.5 * (omega + jnp.swapaxes(omega, 1, 2))

@@ -41,6 +41,7 @@ import numpy as np
 
 from asap._validation import as_positive, as_symmetric, as_vector
 from asap.adjoint import adjoints
+from asap.compilation import jit
 from asap.cost import Cost, QuadraticTrackingCost
 from asap.insertion import QuadraticModel, first_order_action, local_model, second_order_action
 from asap.realtime import RealtimeMixin
@@ -261,7 +262,7 @@ class SAC(RealtimeMixin):
             tau_exponent=float(tau_exponent),
             desired_sensitivity=float(desired_sensitivity),
         )
-        self._plan = jax.jit(self._plan_impl)
+        self._plan = jit(self._plan_impl)
 
     # ------------------------------------------------------------------ pure core
     def default_nominal(self) -> jax.Array:
@@ -291,11 +292,13 @@ class SAC(RealtimeMixin):
         # the nominal control u1 at each grid point (the last point keeps the last step's)
         u1 = jnp.concatenate([nominal_controls, nominal_controls[-1:]], axis=0)
 
-        xs, running, terminal = rollout_costs(system, cost, theta, t0, x0, nominal_controls, dt)
+        xs, running, terminal, stages = rollout_costs(
+            system, cost, theta, t0, x0, nominal_controls, dt, with_stages=True
+        )
         J0 = jnp.sum(running) + terminal
         # the nominal cost from step k on: what a needle starting at k can change
         tail0 = jnp.concatenate([jnp.cumsum(running[::-1])[::-1], jnp.zeros(1)]) + terminal
-        rho, omega = adjoints(system, cost, theta, times, xs, nominal_controls, second)
+        rho, omega = adjoints(system, cost, theta, times, xs, nominal_controls, second, stages)
         h = jax.vmap(lambda x: system.input_matrix(x, theta))(xs)  # (N+1, n, m)
         h_rho = jnp.einsum("knm,kn->km", h, rho)
         lam_max = s.duration_steps[0] * dt

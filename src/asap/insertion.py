@@ -7,9 +7,10 @@ derivative for that placement, see the paper notes),
     J(lambda) - J(0) = lambda dJ/dlambda + lambda^2 / 2 d2J/dlambda2 + O(lambda^3).
 
 Because ``f = g + h u`` is affine in ``u``, (8) is a quadratic function of ``u``. Its
-Hessian is ``Gamma`` and minus its gradient at ``u = 0`` is ``Delta`` of eq. (10); both
-are taken here by automatic differentiation of (8) itself, so no closed form can carry
-a misprint into the controller (the test suite checks the printed closed form too).
+Hessian is ``Gamma`` and minus its gradient at ``u = 0`` is ``Delta`` of eq. (10).
+:func:`insertion_hessian` evaluates (8) as printed; :func:`local_model` writes it as
+that quadratic, from the derivation in its docstring, and the tests check the two
+against each other (and the printed closed form of (10) against both).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from asap._linalg import matvec, transpose_times
+from asap._linalg import congruence, matvec, transpose_times
 from asap.cost import Cost
 from asap.system import System
 
@@ -65,22 +66,38 @@ class QuadraticModel(NamedTuple):
 
 
 def local_model(system: System, cost: Cost, theta, t, x, u1, rho, omega) -> QuadraticModel:
-    """(8) at one time as an exact quadratic in ``u``, by autodiff of (8) at ``u = 0``.
+    """(8) at one time as an exact quadratic in ``u``; ``gamma`` and ``delta`` are
+    those of eq. (10).
 
-    ``gamma`` and ``delta`` are those of eq. (10). Evaluating the quadratic is then
-    exact for any ``u`` and needs no further derivative of the dynamics.
+    With ``f = g + h u``, ``e = u - u1`` and ``f(u) = f1 + h e``, the state Jacobian is
+    ``A(u) = A1 + sum_j e_j dh_j/dx``, so the bracket of (8) is
+    ``A(u) f(u) + A1 f1 - 2 A1 f(u) = sum_j e_j dh_j/dx (f1 + h e) - A1 h e`` and
+
+        (8) = e^T M e + b^T e,   M = h^T Omega h + P,   P_jk = rho^T dh_j/dx h_k,
+        b = q - h^T A1^T rho - h^T dl/dx^T,   q_j = rho^T dh_j/dx f1.
+
+    ``P``, ``q`` and ``h^T A1^T rho`` are the derivatives of ``(rho^T f(x, u1),
+    h(x)^T rho)`` along ``h_1 .. h_m`` and ``f1``: ``m + 1`` Jacobian-vector products of
+    the model, where differentiating (8) itself twice in ``u`` nests three derivatives.
+    In ``u``: ``gamma = M + M^T``, ``delta = gamma u1 - b`` and the value at ``u = 0``
+    is ``u1^T M u1 - b^T u1``.
     """
+    m = system.n_inputs
+    f1 = system.f(x, u1, theta)
+    h = system.input_matrix(x, theta)
 
-    def hess(u):
-        return insertion_hessian(system, cost, theta, t, x, u1, u, rho, omega)
+    def probe(xx):
+        h_rho = transpose_times(system.input_matrix(xx, theta), rho)
+        return jnp.concatenate([(rho @ system.f(xx, u1, theta))[None], h_rho])
 
-    def gradient(u):
-        value, grad = jax.value_and_grad(hess)(u)
-        return grad, (grad, value)
-
-    zero = jnp.zeros(system.n_inputs)
-    gamma, (grad0, value0) = jax.jacfwd(gradient, has_aux=True)(zero)
-    return QuadraticModel(0.5 * (gamma + gamma.T), -grad0, value0)
+    directions = jnp.concatenate([h.T, f1[None]], axis=0)  # (m + 1, n)
+    d = jax.vmap(lambda v: jax.jvp(probe, (x,), (v,))[1])(directions)  # (m + 1, 1 + m)
+    P = d[:m, 1:].T
+    b = d[m, 1:] - d[:m, 0] - transpose_times(h, jax.grad(cost.running_cost)(x, t))
+    M = congruence(h, omega) + P
+    gamma = M + M.T
+    offset = jnp.sum(u1 * matvec(M, u1)) - jnp.sum(b * u1)
+    return QuadraticModel(gamma, matvec(gamma, u1) - b, offset)
 
 
 def quadratic_model(system: System, cost: Cost, theta, t, x, u1, rho, omega):

@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asap.compilation import jit
+
 
 class StatePacker:
     """Flatten a pytree of arrays into one float64 vector and back, with a fixed layout.
@@ -91,7 +93,7 @@ class RealtimeMixin:
                 return packer.pack(state), u
 
             self._packer = packer
-            self._packed_cycle = jax.jit(cycle)
+            self._packed_cycle = jit(cycle)
         return self._packer, self._packed_cycle
 
     @property

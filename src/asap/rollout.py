@@ -29,21 +29,26 @@ def rollout(
     return states, jnp.sum(running) + terminal
 
 
-def rollout_costs(system, cost, theta, t0, x0, controls, dt):
+def rollout_costs(system, cost, theta, t0, x0, controls, dt, with_stages: bool = False):
     """:func:`rollout` with the cost split: ``(states, running (N,), terminal)``.
 
-    ``running[k]`` is the running cost accrued over step ``k``.
+    ``running[k]`` is the running cost accrued over step ``k``. With ``with_stages``,
+    also the RK4 stage points of every step, ``(N, 4, n)``, for
+    :func:`asap.adjoint.adjoints`.
     """
-    step = step_map(system, cost, theta, dt)
+    step = step_map(system, cost, theta, dt, with_stages=True)
 
     def body(x, k):
-        x_next, dj = step(x, t0 + k * dt, controls[k])
-        return x_next, (x_next, dj)
+        x_next, dj, stages = step(x, t0 + k * dt, controls[k])
+        return x_next, (x_next, dj, stages)
 
     steps = controls.shape[0]
-    x_f, (xs, running) = jax.lax.scan(body, x0, jnp.arange(steps))
+    x_f, (xs, running, stages) = jax.lax.scan(body, x0, jnp.arange(steps))
     states = jnp.concatenate([x0[None], xs], axis=0)
-    return states, running, cost.terminal_cost(x_f, t0 + steps * dt)
+    terminal = cost.terminal_cost(x_f, t0 + steps * dt)
+    if with_stages:
+        return states, running, terminal, stages
+    return states, running, terminal
 
 
 def tail_cost(system, cost, theta, t0, k0, x_k0, controls, dt) -> jax.Array:

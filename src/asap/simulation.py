@@ -32,6 +32,7 @@ import numpy as np
 from asap._io import write_atomic
 from asap._validation import as_positive, as_vector
 from asap.adjoint import step_map
+from asap.compilation import jit
 from asap.cost import Cost
 from asap.system import System
 
@@ -418,7 +419,7 @@ def simulate(
         carry0 = initial_carry(controller, plant.n_inputs, state0, x0)
         # compiled ahead of time, so that the timing excludes compilation without
         # running the whole closed loop twice
-        run = jax.jit(steps).lower(carry0, times).compile()
+        run = jit(steps).lower(carry0, times).compile()
         start = time.perf_counter()
         _, (xs, us, dcosts, infos, bads, commands) = jax.block_until_ready(run(carry0, times))
         per_cycle = (time.perf_counter() - start) / K
@@ -699,12 +700,12 @@ def _loop(
     controller, plant, cost, plant_theta, substeps, state0, x0, times, progress, rates=None
 ):
     """The per-sample Python loop of the "loop" engine, with timed controller calls."""
-    cycle = jax.jit(controller.cycle)
-    step = jax.jit(
+    cycle = jit(controller.cycle)
+    step = jit(
         lambda t, x, u: plant_step(plant, cost, plant_theta, t, x, u, controller.ts, substeps)
     )
     limit = None if rates is None else jnp.asarray(rates * controller.ts)
-    tell = jax.jit(lambda s, u: tell_applied_control(controller, s, u))
+    tell = jit(lambda s, u: tell_applied_control(controller, s, u))
     state, x = state0, x0
     actuator = initial_actuator(controller, state0, plant.n_inputs)
     jax.block_until_ready(cycle(state, times[0], x))  # compile outside the timing

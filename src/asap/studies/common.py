@@ -44,6 +44,7 @@ import numpy as np
 
 from asap._io import write_json, write_text
 from asap.adaptive import AdaptiveCycleInfo, AdaptiveSAC, AdaptiveState
+from asap.compilation import COMPILER_OPTIONS
 from asap.controller import SAC
 from asap.cost import Cost
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
@@ -108,9 +109,8 @@ class StudyConfig:
         Threads that simulate equal parts of each batch (default: the CPU count, at
         most 4); the results do not depend on it beyond round-off.
     compiler_options:
-        XLA options for the closed loop. The default turns XLA's CPU fusion emitters
-        off: measured here (jax 0.10, 2 cores) that cut the compile time of the glider
-        loop from about 26 to 17 CPU seconds at the same run time.
+        XLA options for the closed loop; default
+        :data:`asap.compilation.COMPILER_OPTIONS` (see there why).
     quick:
         Whether this is the short (CI) version.
     """
@@ -142,7 +142,7 @@ class StudyConfig:
     divergence_bound: float = 5.0
     chunks: int = 20
     workers: int = field(default_factory=lambda: max(1, min(4, os.cpu_count() or 1)))
-    compiler_options: tuple[tuple[str, Any], ...] = (("xla_cpu_use_fusion_emitters", False),)
+    compiler_options: tuple[tuple[str, Any], ...] = tuple(COMPILER_OPTIONS.items())
     quick: bool = False
 
     def __post_init__(self) -> None:

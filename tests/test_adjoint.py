@@ -1,0 +1,101 @@
+"""The stage-by-stage discrete adjoint against automatic differentiation of the predicted cost.
+
+:func:`asap.adjoint.adjoints` assembles rho and Omega from derivatives of single field
+evaluations at the RK4 stage points (the module docstring derives it). Its claim is
+that they are the exact gradient and Hessian of the *discrete* predicted cost (3) from
+step k on, so they are checked against ``jax.grad`` and ``jax.hessian`` of that cost,
+differentiated through the whole RK4 rollout, to round-off.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import asap
+from asap.adjoint import adjoints, step_map
+from asap.models import glider
+from asap.rollout import rollout_cost, rollout_costs
+
+HORIZON_STEPS = 12
+DT = 0.1
+
+
+def glider_case():
+    system = glider()
+    cost = asap.QuadraticTrackingCost(
+        np.diag([3.0, 2.0, 0.5, 0.0, 0.0, 0.1]),
+        np.diag([5.0, 4.0, 0.0, 0.0, 0.0, 0.0]),
+        lambda t: jnp.array([0.3 * t, 0.1 * t, 0.0, 0.0, 0.0, 0.0]),
+    )
+    x0 = np.array([0.0, 0.0, -0.4, 0.3, 0.02, 0.01])
+    rng = np.random.default_rng(3)
+    controls = rng.uniform(-1.0, 1.0, (HORIZON_STEPS, 2)) * np.array([0.01, 0.05])
+    return system, cost, x0, controls
+
+
+def coupled_case(system, cost):
+    rng = np.random.default_rng(4)
+    return system, cost, np.array([0.4, -0.3, 0.6]), rng.uniform(-2, 2, (HORIZON_STEPS, 2))
+
+
+@pytest.fixture(params=["coupled", "glider"])
+def case(request, coupled_system, coupled_cost):
+    if request.param == "glider":
+        return glider_case()
+    return coupled_case(coupled_system, coupled_cost)
+
+
+@pytest.mark.parametrize("second_order", [True, False])
+def test_adjoints_are_the_derivatives_of_the_discrete_predicted_cost(case, second_order):
+    system, cost, x0, controls = case
+    theta = jnp.asarray(system.params)
+    t0 = 0.2
+    times = t0 + DT * jnp.arange(HORIZON_STEPS + 1)
+    controls = jnp.asarray(controls)
+    xs, _, _, stages = rollout_costs(
+        system, cost, theta, t0, jnp.asarray(x0), controls, DT, with_stages=True
+    )
+    rho, omega = adjoints(system, cost, theta, times, xs, controls, second_order, stages)
+    assert (omega is None) == (not second_order)
+    for k in (0, 5, HORIZON_STEPS - 1, HORIZON_STEPS):
+
+        def cost_to_go(x, k=k):
+            if k == HORIZON_STEPS:
+                return cost.terminal_cost(x, t0 + k * DT)
+            return rollout_cost(system, cost, theta, t0 + k * DT, x, controls[k:], DT)
+
+        scale = float(jnp.max(jnp.abs(jax.grad(cost_to_go)(xs[k])))) + 1.0
+        np.testing.assert_allclose(rho[k], jax.grad(cost_to_go)(xs[k]), rtol=1e-10,
+                                   atol=1e-12 * scale)
+        if second_order:
+            hess = jax.hessian(cost_to_go)(xs[k])
+            np.testing.assert_allclose(omega[k], hess, rtol=1e-9,
+                                       atol=1e-11 * (float(jnp.max(jnp.abs(hess))) + 1.0))
+
+
+def test_stage_points_are_recomputed_when_not_given(coupled_system, coupled_cost):
+    system, cost, x0, controls = coupled_case(coupled_system, coupled_cost)
+    theta = jnp.asarray(system.params)
+    times = DT * jnp.arange(HORIZON_STEPS + 1)
+    controls = jnp.asarray(controls)
+    xs, _, _, stages = rollout_costs(
+        system, cost, theta, 0.0, jnp.asarray(x0), controls, DT, with_stages=True
+    )
+    given = adjoints(system, cost, theta, times, xs, controls, True, stages)
+    recomputed = adjoints(system, cost, theta, times, xs, controls, True)
+    for a, b in zip(given, recomputed, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_step_with_stages_is_the_plain_step(coupled_system, coupled_cost):
+    theta = jnp.asarray(coupled_system.params)
+    plain = step_map(coupled_system, coupled_cost, theta, DT)
+    staged = step_map(coupled_system, coupled_cost, theta, DT, with_stages=True)
+    x, u = jnp.array([0.4, -0.3, 0.6]), jnp.array([1.0, -0.5])
+    x_next, dj = plain(x, 0.3, u)
+    x_next_s, dj_s, stages = staged(x, 0.3, u)
+    np.testing.assert_array_equal(x_next, x_next_s)
+    np.testing.assert_array_equal(dj, dj_s)
+    assert stages.shape == (4, 3)
+    np.testing.assert_array_equal(stages[0], x)
