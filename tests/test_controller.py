@@ -353,3 +353,28 @@ def test_step_returns_the_first_committed_control(coupled_system, coupled_cost):
     u = controller.step(0.0, x)
     np.testing.assert_allclose(u, plan.applied_control)
     assert u.shape == (2,)
+
+
+def test_local_model_is_8_as_printed_for_the_glider():
+    """The quadratic of local_model (derived from f = g + h u) equals (8) evaluated as
+    printed, at arbitrary actions, on a model whose h depends on the state."""
+    from asap.insertion import local_model
+    from asap.models import glider
+
+    system = glider()
+    cost = asap.QuadraticTrackingCost(
+        np.diag([3.0, 2.0, 0.5, 0.1, 0.1, 0.1]), np.diag([1.0] * 6),
+        lambda t: jnp.array([0.3 * t, 0.1 * t, 0.0, 0.0, 0.0, 0.0]),
+    )
+    theta = jnp.asarray(system.params)
+    rng = np.random.default_rng(7)
+    x = jnp.array([0.1, 0.2, -0.4, 0.3, 0.02, 0.01])
+    u1 = jnp.array([0.004, -0.03])
+    rho = jnp.asarray(rng.standard_normal(6))
+    a = rng.standard_normal((6, 6))
+    omega = jnp.asarray(a + a.T)
+    model = jax.jit(lambda: local_model(system, cost, theta, 0.7, x, u1, rho, omega))()
+    for u in rng.uniform(-1.0, 1.0, (5, 2)) * np.array([0.05, 0.1]):
+        u = jnp.asarray(u)
+        printed = insertion_hessian(system, cost, theta, 0.7, x, u1, u, rho, omega)
+        np.testing.assert_allclose(model(u), printed, rtol=1e-10, atol=1e-12 * abs(printed))

@@ -305,8 +305,8 @@ class SAC(RealtimeMixin):
 
         if second:
             model = jax.vmap(
-                lambda t, x, u, r, o: local_model(system, cost, theta, t, x, u, r, o)
-            )(times, xs, u1, rho, omega)
+                lambda t, x, u, r, o, hh: local_model(system, cost, theta, t, x, u, r, o, hh)
+            )(times, xs, u1, rho, omega, h)
             gamma, delta = model.gamma, model.delta
 
             def action(k, lam):

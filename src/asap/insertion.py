@@ -20,7 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from asap._linalg import congruence, matvec, transpose_times
+from asap._linalg import congruence, matmul, matvec, transpose_times
 from asap.cost import Cost
 from asap.system import System
 
@@ -65,36 +65,35 @@ class QuadraticModel(NamedTuple):
         return 0.5 * jnp.sum(u * matvec(self.gamma, u)) - jnp.sum(self.delta * u) + self.offset
 
 
-def local_model(system: System, cost: Cost, theta, t, x, u1, rho, omega) -> QuadraticModel:
+def local_model(
+    system: System, cost: Cost, theta, t, x, u1, rho, omega, h: jax.Array | None = None
+) -> QuadraticModel:
     """(8) at one time as an exact quadratic in ``u``; ``gamma`` and ``delta`` are
-    those of eq. (10).
+    those of eq. (10). ``h`` is the input matrix at ``x`` if the caller has it.
 
     With ``f = g + h u``, ``e = u - u1`` and ``f(u) = f1 + h e``, the state Jacobian is
     ``A(u) = A1 + sum_j e_j dh_j/dx``, so the bracket of (8) is
     ``A(u) f(u) + A1 f1 - 2 A1 f(u) = sum_j e_j dh_j/dx (f1 + h e) - A1 h e`` and
 
-        (8) = e^T M e + b^T e,   M = h^T Omega h + P,   P_jk = rho^T dh_j/dx h_k,
-        b = q - h^T A1^T rho - h^T dl/dx^T,   q_j = rho^T dh_j/dx f1.
+        (8) = e^T M e + b^T e,   M = h^T Omega h + W^T h,   b = W^T f1 - h^T (A1^T rho + dl/dx^T)
 
-    ``P``, ``q`` and ``h^T A1^T rho`` are the derivatives of ``(rho^T f(x, u1),
-    h(x)^T rho)`` along ``h_1 .. h_m`` and ``f1``: ``m + 1`` Jacobian-vector products of
-    the model, where differentiating (8) itself twice in ``u`` nests three derivatives.
-    In ``u``: ``gamma = M + M^T``, ``delta = gamma u1 - b`` and the value at ``u = 0``
-    is ``u1^T M u1 - b^T u1``.
+    where column ``j`` of ``W`` is ``grad_x (rho^T h_j)``: the derivative in ``u_j`` of
+    ``grad_x rho^T f(x, u) = A(u)^T rho``. One reverse pass through the model with
+    ``m`` forward tangents over it gives ``W`` and, as its value, ``A1^T rho``, where
+    differentiating (8) itself twice in ``u`` nests three derivatives. In ``u``:
+    ``gamma = M + M^T``, ``delta = gamma u1 - b`` and the value at ``u = 0`` is
+    ``u1^T M u1 - b^T u1``.
     """
-    m = system.n_inputs
+    h = system.input_matrix(x, theta) if h is None else h
+
+    def adjoint_rate(u):  # A(u)^T rho
+        value = jax.grad(lambda xx: jnp.sum(rho * system.f(xx, u, theta)))(x)
+        return value, value
+
+    W, a1_rho = jax.jacfwd(adjoint_rate, has_aux=True)(u1)  # (n, m), (n,)
     f1 = system.f(x, u1, theta)
-    h = system.input_matrix(x, theta)
-
-    def probe(xx):
-        h_rho = transpose_times(system.input_matrix(xx, theta), rho)
-        return jnp.concatenate([(rho @ system.f(xx, u1, theta))[None], h_rho])
-
-    directions = jnp.concatenate([h.T, f1[None]], axis=0)  # (m + 1, n)
-    d = jax.vmap(lambda v: jax.jvp(probe, (x,), (v,))[1])(directions)  # (m + 1, 1 + m)
-    P = d[:m, 1:].T
-    b = d[m, 1:] - d[:m, 0] - transpose_times(h, jax.grad(cost.running_cost)(x, t))
-    M = congruence(h, omega) + P
+    M = congruence(h, omega) + matmul(W.T, h)
+    b = transpose_times(W, f1) - transpose_times(h, a1_rho + jax.grad(cost.running_cost)(x, t))
     gamma = M + M.T
     offset = jnp.sum(u1 * matvec(M, u1)) - jnp.sum(b * u1)
     return QuadraticModel(gamma, matvec(gamma, u1) - b, offset)
