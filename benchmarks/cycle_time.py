@@ -16,6 +16,7 @@ import argparse
 
 import asap
 from asap._io import write_json
+from asap.compilation import COMPILER_OPTIONS
 from asap.benchmark import (
     cycle_row,
     format_cycles,
@@ -52,11 +53,14 @@ def main() -> None:
             stats = time_closed_loop(
                 controller, system, START, args.repeats, position=(2,),
                 record=visited if adaptive else None, replay=None if adaptive else visited,
+                compiler_options=COMPILER_OPTIONS,
             )
             pair.append(cycle_row("cart_pendulum", order, adaptive, controller, stats))
         rows.extend(reversed(pair))
         # the same samples again, both cycles called back to back in alternating order
-        overheads[order] = paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, visited)
+        overheads[order] = paired_overhead(
+            asap.AdaptiveSAC(sac, estimator), sac, visited, compiler_options=COMPILER_OPTIONS
+        )
     print(format_cycles(rows))
     for order in (1, 2):
         plain, adap = (r["median_ms"] for r in rows if r["order"] == order)
