@@ -16,7 +16,6 @@ import argparse
 
 import asap
 from asap._io import write_json
-from asap.compilation import COMPILER_OPTIONS
 from asap.benchmark import (
     cycle_row,
     format_cycles,
@@ -25,6 +24,7 @@ from asap.benchmark import (
     paired_overhead,
     time_closed_loop,
 )
+from asap.compilation import COMPILER_OPTIONS
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum
 from asap.studies.cart_pendulum import HORIZON, START, TS, R, swing_up_cost
