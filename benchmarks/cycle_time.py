@@ -24,7 +24,6 @@ from asap.benchmark import (
     paired_overhead,
     time_closed_loop,
 )
-from asap.compilation import COMPILER_OPTIONS
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum
 from asap.studies.cart_pendulum import HORIZON, START, TS, R, swing_up_cost
@@ -53,14 +52,11 @@ def main() -> None:
             stats = time_closed_loop(
                 controller, system, START, args.repeats, position=(2,),
                 record=visited if adaptive else None, replay=None if adaptive else visited,
-                compiler_options=COMPILER_OPTIONS,
             )
             pair.append(cycle_row("cart_pendulum", order, adaptive, controller, stats))
         rows.extend(reversed(pair))
         # the same samples again, both cycles called back to back in alternating order
-        overheads[order] = paired_overhead(
-            asap.AdaptiveSAC(sac, estimator), sac, visited, compiler_options=COMPILER_OPTIONS
-        )
+        overheads[order] = paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, visited)
     print(format_cycles(rows))
     for order in (1, 2):
         plain, adap = (r["median_ms"] for r in rows if r["order"] == order)

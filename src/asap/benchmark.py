@@ -47,6 +47,7 @@ import numpy as np
 
 from asap._io import write_json
 from asap._validation import as_vector
+from asap.compilation import COMPILER_OPTIONS
 from asap.realtime import StatePacker
 from asap.rollout import rollout
 from asap.simulation import _compile, plant_step
@@ -259,9 +260,11 @@ def compile_cycle(cycle: Callable, state, t, x, compiler_options: Mapping[str, A
     """Trace, lower and compile ``cycle`` (e.g. the packed cycle of :func:`packed`) for
     ``(state, t, x)``.
 
-    Returns ``(compiled, trace_s, xla_compile_s)``. JAX's persistent compilation cache
-    is off meanwhile (the studies turn it on), so that the time is a compilation and
-    not a read from disk.
+    ``compiler_options`` defaults to :data:`asap.compilation.COMPILER_OPTIONS`, the
+    options :meth:`asap.SAC.step` compiles with, so that what is timed is what a real-time
+    loop runs. Returns ``(compiled, trace_s, xla_compile_s)``. JAX's persistent
+    compilation cache is off meanwhile (the studies turn it on), so that the time is a
+    compilation and not a read from disk.
     """
     cache_on = jax.config.jax_enable_compilation_cache
     jax.config.update("jax_enable_compilation_cache", False)
@@ -269,7 +272,8 @@ def compile_cycle(cycle: Callable, state, t, x, compiler_options: Mapping[str, A
         start = time.perf_counter()
         lowered = jax.jit(cycle).lower(state, t, x)
         traced = time.perf_counter()
-        compiled = _compile(lowered, dict(compiler_options or {}))
+        options = COMPILER_OPTIONS if compiler_options is None else compiler_options
+        compiled = _compile(lowered, dict(options))
         done = time.perf_counter()
     finally:
         jax.config.update("jax_enable_compilation_cache", cache_on)
@@ -327,7 +331,7 @@ def time_closed_loop(
     substeps:
         RK4 steps per sample of the plant.
     compiler_options:
-        XLA options of the cycle's compilation.
+        XLA options of the cycle's compilation (default those of :func:`compile_cycle`).
     position:
         Indices of the position states, for the prediction's position error (default
         the first two).
