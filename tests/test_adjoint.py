@@ -14,7 +14,7 @@ import pytest
 
 import asap
 from asap.adjoint import adjoints, step_map
-from asap.models import glider
+from asap.models import cart_pendulum, glider
 from asap.rollout import rollout_cost, rollout_costs
 
 HORIZON_STEPS = 12
@@ -39,10 +39,34 @@ def coupled_case(system, cost):
     return system, cost, np.array([0.4, -0.3, 0.6]), rng.uniform(-2, 2, (HORIZON_STEPS, 2))
 
 
-@pytest.fixture(params=["coupled", "glider"])
+def unread_case():
+    # the cart-pendulum's rates never read the cart position, and a pure integrator's
+    # read no state: the derivatives skipped for them must still come out exact
+    system = cart_pendulum()
+    cost = asap.QuadraticTrackingCost(
+        np.diag([4.0, 0.5, 2.0, 0.3]), np.diag([3.0, 0.0, 1.0, 0.0]), np.zeros(4)
+    )
+    rng = np.random.default_rng(6)
+    return system, cost, np.array([2.5, 0.3, -0.4, 0.2]), rng.uniform(-5, 5, (HORIZON_STEPS, 1))
+
+
+def integrator_case():
+    system = asap.System(lambda x, u, theta: theta[0] * u, 2, 2, [1.5])
+    cost = asap.QuadraticTrackingCost(
+        np.array([[2.0, 0.5], [0.5, 1.0]]), np.eye(2), lambda t: jnp.array([jnp.sin(t), t])
+    )
+    rng = np.random.default_rng(7)
+    return system, cost, np.array([0.3, -0.2]), rng.uniform(-1, 1, (HORIZON_STEPS, 2))
+
+
+@pytest.fixture(params=["coupled", "glider", "cart_pendulum", "integrator"])
 def case(request, coupled_system, coupled_cost):
     if request.param == "glider":
         return glider_case()
+    if request.param == "cart_pendulum":
+        return unread_case()
+    if request.param == "integrator":
+        return integrator_case()
     return coupled_case(coupled_system, coupled_cost)
 
 

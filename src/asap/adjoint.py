@@ -35,8 +35,15 @@ dt (J_{i+1}^T lambda_{i+1}; 0)``,
 derivative is one of a single field evaluation, taken at all ``4 N`` stage points in
 one batch: the same numbers as differentiating the whole step (the tests check them
 against it), in a fraction of the compile time, because a derivative of the field
-compiles far faster than the same derivative nested through four stages. The
-sequential sweeps are one matrix-vector, respectively two matrix-matrix products per
+compiles far faster than the same derivative nested through four stages.
+
+The two parts of ``E`` are differentiated apart: ``dl/dx`` by one reverse pass and
+``d2l/dx2`` (weighted by ``lambda_i[n] = dt b_i``) by a Hessian of ``l``, and ``f`` only
+along the states it reads (:attr:`asap.System.states_read`, from the structure of the
+model's code): a column of ``df/dx``, and a row and column of ``d2/dX2 lambda^T f``, of
+a state ``f`` never reads are zero everywhere. The studies' glider and fish read 4 of
+their 6 states (not their position), which takes a third of the tangents out of both
+derivative passes, with the same numbers. The sequential sweeps are one matrix-vector, respectively two matrix-matrix products per
 step. All small products are broadcasts and sums (:mod:`asap._linalg`), which fuse,
 rather than ``dot`` library calls, which on the CPU cost more than the arithmetic.
 """
@@ -46,7 +53,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from asap._linalg import congruence, matmul, transpose_times
+from asap._linalg import congruence, matmul, put, take, transpose_times
 from asap.cost import Cost
 from asap.integrators import RK4_NODES, RK4_WEIGHTS, rk4_stages
 from asap.system import System
@@ -82,6 +89,13 @@ def step_map(system: System, cost: Cost, theta, dt, with_stages: bool = False):
     return step
 
 
+def _widen(a: jax.Array, indices, size: int, axis: int) -> jax.Array:
+    """``a`` with its ``axis`` placed at ``indices`` of an axis of ``size``, zeros elsewhere."""
+    moved = jnp.moveaxis(a, axis, 0)
+    zeros = jnp.zeros((size,) + moved.shape[1:], a.dtype)
+    return jnp.moveaxis(put(zeros, indices, moved), 0, axis)
+
+
 def adjoints(
     system: System,
     cost: Cost,
@@ -103,7 +117,6 @@ def adjoints(
     """
     dt = times[1] - times[0]
     steps, n = xs.shape[0] - 1, xs.shape[1]
-    field = extended_field(system, cost, theta)
     if stages is None:
         step = step_map(system, cost, theta, dt, with_stages=True)
         stages = jax.vmap(step)(xs[:-1], times[:-1], controls)[2]
@@ -117,8 +130,15 @@ def adjoints(
     def per_stage(a):
         return a.reshape((steps, 4) + a.shape[1:])
 
-    points = (flat(stages), flat(stage_times), flat(stage_controls))
-    J = per_stage(jax.vmap(jax.jacfwd(field))(*points))  # (N, 4, n + 1, n)
+    X, stage_t, stage_u = flat(stages), flat(stage_times), flat(stage_controls)
+    read = system.states_read
+
+    def f_of_read(x_read, x, u):
+        return system.f(put(x, read, x_read), u, theta)
+
+    Jf = jax.vmap(lambda x, u: jax.jacfwd(f_of_read)(take(x, read), x, u))(X, stage_u)
+    dl = jax.vmap(jax.grad(cost.running_cost))(X, stage_t)
+    J = per_stage(jnp.concatenate([_widen(Jf, read, n, 2), dl[:, None, :]], axis=1))
     eye = jnp.eye(n, dtype=xs.dtype)
     S = [jnp.broadcast_to(eye, (steps, n, n))]
     JS = [J[:, 0]]
@@ -149,10 +169,14 @@ def adjoints(
             [mu, jnp.zeros((steps, 1), xs.dtype)], axis=1
         )
 
-    def weighted_hessian(x, t, u, weight):
-        return jax.hessian(lambda xx: jnp.sum(weight * field(xx, t, u)))(x)
+    weights = flat(jnp.stack(lam, axis=1))  # (4 N, n + 1)
 
-    H = per_stage(jax.vmap(weighted_hessian)(*points, flat(jnp.stack(lam, axis=1))))
+    def weighted_hessian_of_f(x, u, weight):
+        return jax.hessian(lambda xr: jnp.sum(weight * f_of_read(xr, x, u)))(take(x, read))
+
+    Hf = jax.vmap(weighted_hessian_of_f)(X, stage_u, weights[:, :n])  # (4 N, r, r)
+    Hl = jax.vmap(jax.hessian(cost.running_cost))(X, stage_t)
+    H = per_stage(_widen(_widen(Hf, read, n, 1), read, n, 2) + weights[:, n, None, None] * Hl)
     T = H[:, 0] + sum(jax.vmap(congruence)(S[i], H[:, i]) for i in range(1, 4))
     omega_f = jax.hessian(cost.terminal_cost)(x_f, t_f)
 

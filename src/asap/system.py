@@ -8,6 +8,7 @@ affine in ``u`` (second-order SAC, eq. (10), is derived for that class only).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap._validation import as_bounds, as_names, as_vector
+from asap.dependence import read_states
 
 Dynamics = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -116,6 +118,17 @@ class System:
     @property
     def n_params(self) -> int:
         return int(self.params.size)
+
+    @functools.cached_property
+    def states_read(self) -> tuple[int, ...]:
+        """The indices of the states ``f`` can depend on, ascending.
+
+        Read from the structure of ``dynamics`` (:func:`asap.dependence.read_states`),
+        not from sample values: a state left out is one ``f`` never reads, such as a
+        mobile robot's position. Derivatives with respect to the other states are zero
+        everywhere, so :mod:`asap.adjoint` does not take them.
+        """
+        return read_states(self.dynamics, self.n_states, self.n_inputs, self.n_params)
 
     @property
     def lower(self) -> np.ndarray:
