@@ -43,9 +43,10 @@ along the states it reads (:attr:`asap.System.states_read`, from the structure o
 model's code): a column of ``df/dx``, and a row and column of ``d2/dX2 lambda^T f``, of
 a state ``f`` never reads are zero everywhere. The studies' glider and fish read 4 of
 their 6 states (not their position), which takes a third of the tangents out of both
-derivative passes, with the same numbers. The sequential sweeps are one matrix-vector, respectively two matrix-matrix products per
-step. All small products are broadcasts and sums (:mod:`asap._linalg`), which fuse,
-rather than ``dot`` library calls, which on the CPU cost more than the arithmetic.
+derivative passes, with the same numbers. The sequential sweeps are one
+matrix-vector, respectively two matrix-matrix products per step. All small products
+are broadcasts and sums (:mod:`asap._linalg`), which fuse, rather than ``dot`` library
+calls, which on the CPU cost more than the arithmetic.
 """
 
 from __future__ import annotations
