@@ -65,3 +65,30 @@ def test_cycle_state_keeps_its_types(coupled_system, coupled_cost):
         leaves = jax.tree_util.tree_leaves
         for a, b in zip(leaves(state), leaves(out), strict=True):
             assert (a.dtype, a.shape, a.weak_type) == (b.dtype, b.shape, b.weak_type)
+
+
+def test_the_realtime_cycle_leaves_out_the_excitation_it_does_not_report():
+    # the excitation is an eigendecomposition per group: step() returns only the
+    # control, so its compiled cycle must not contain one; the cycle with its info does
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    system = cart_pendulum()
+    sac = asap.SAC(system, swing_up_cost(), 0.3, TS, order=1, R=R)
+    lp = LinearParameterisation(system, joint=True)  # one group of 3: no closed form
+    adaptive = asap.AdaptiveSAC(sac, OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=5e4), TS))
+    state, t, x = adaptive.init_state(), jnp.asarray(0.0), jnp.asarray(START, dtype=float)
+
+    def calls(compiled, *args):
+        text = compiled.lower(*args).compile().as_text()
+        return set(re.findall(r'custom_call_target="([^"]+)"', text))
+
+    assert any("syevd" in c for c in calls(jax.jit(adaptive.cycle), state, t, x))
+    packer, packed = adaptive._realtime()  # what step() runs, already a jit
+    assert not any("syevd" in c for c in calls(packed, packer.pack(state), t, x))
+    info = jax.jit(adaptive.cycle)(state, t, x)[2]
+    est = adaptive.estimator
+    updated = est.update(state.estimator, x, state.controller.last_control)
+    np.testing.assert_array_equal(info.excitation, est.excitation(updated))

@@ -476,7 +476,7 @@ def test_paper_p0_values_stay_bounded_and_converge(pendulum, pendulum_run, paper
     for P in (np.asarray(P) for P in est.covariances(states)):  # (time, p, p) per group
         np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
         assert np.all(np.linalg.eigvalsh(P) > 0)
-    assert np.all(np.asarray(states.excitation[-1]) > 1e-3)  # the multi-sine excites
+    assert np.all(np.asarray(est.excitation(states)[-1]) > 1e-3)  # the multi-sine excites
 
 
 @pytest.mark.parametrize("p0", [5e4, 1e8])
@@ -519,7 +519,7 @@ def test_excitation_vanishes_at_rest(pendulum, pendulum_run, paper_estimators):
     n = len(pendulum_run[2])
     xs = np.zeros((n, 4))  # at rest upright, no input: phi = 0, nothing to learn from
     states, estimates = run_online(est, 0.5 * pendulum.params, xs, np.zeros((n, 1)))
-    np.testing.assert_array_equal(np.asarray(states.excitation[-1]), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(est.excitation(states)[-1]), [0.0, 0.0])
     np.testing.assert_allclose(estimates[-1], 0.5 * pendulum.params)
 
 

@@ -109,7 +109,7 @@ class AdaptiveSAC(RealtimeMixin):
             **info._asdict(),
             theta=theta,
             prediction_error=est.eps,
-            excitation=est.excitation,
+            excitation=self.estimator.excitation(est),
             estimation_skipped=est.skipped,
         )
         return AdaptiveState(cstate, est), u, full

@@ -54,8 +54,6 @@ class OnlineState(NamedTuple):
     z, eps:
         The filtered measurement and the a priori prediction error of each row at the
         last sample, ``(n_rows,)``; NaN where no regression update was made.
-    excitation:
-        Smallest eigenvalue of each group's ``information``, ``(n_groups,)``.
     updated:
         Whether the last sample updated the estimates.
     skipped:
@@ -71,7 +69,6 @@ class OnlineState(NamedTuple):
     base: jax.Array
     z: jax.Array
     eps: jax.Array
-    excitation: jax.Array
     updated: jax.Array
     skipped: jax.Array
     count: jax.Array
@@ -230,7 +227,6 @@ class OnlineEstimator:
             base=base,
             z=nan,
             eps=nan,
-            excitation=jnp.zeros(len(lp.groups)),
             updated=jnp.asarray(False),
             skipped=jnp.asarray(False),
             count=jnp.asarray(0, dtype=jnp.int64),
@@ -282,7 +278,6 @@ class OnlineEstimator:
             base=state.base,
             z=jnp.where(valid, z, jnp.nan),
             eps=eps,
-            excitation=self._excitation(info),
             updated=valid & ~jnp.any(bad),
             skipped=skipped,
             count=state.count + 1,
@@ -315,7 +310,22 @@ class OnlineEstimator:
             ]
         )
 
-    def _excitation(self, info: jax.Array) -> jax.Array:
+    def excitation(self, state: OnlineState) -> jax.Array:
+        """Smallest eigenvalue of each group's information matrix, ``(n_groups,)``.
+
+        ``information`` is the exponentially weighted mean of ``phi_f phi_f^T / m`` over
+        ``excitation_window`` seconds; an excitation near zero means some combination
+        of the group's parameters is not being learned. It is computed from the state
+        rather than kept in it, so that a real-time cycle that does not report it
+        (``step()``) does not compute it (an eigendecomposition per group: 2 % of the
+        adaptive glider cycle). ``state`` may carry leading axes, e.g. a time series.
+        """
+        info = state.information
+        lead = info.shape[:-3]
+        flat = info.reshape((-1,) + info.shape[-3:])
+        return jax.vmap(self._smallest_eigenvalues)(flat).reshape(lead + (info.shape[-3],))
+
+    def _smallest_eigenvalues(self, info: jax.Array) -> jax.Array:
         """Smallest eigenvalue of each group's information matrix, ``(G,)``."""
         active = jnp.asarray(self._active)
         if self._active.shape[1] <= 2:

@@ -449,7 +449,7 @@ class VariantController:
             **info._asdict(),
             theta=theta,
             prediction_error=est.eps,
-            excitation=est.excitation,
+            excitation=a.estimator.excitation(est),
             estimation_skipped=est.skipped,
         )
         full = MappedCycleInfo(**fields, **extra) if extra else AdaptiveCycleInfo(**fields)
