@@ -35,8 +35,8 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="write the rows here")
     parser.add_argument("--repeats", type=int, default=500, help="timed cycles per row")
     parser.add_argument("--threads", type=int, default=1,
-                        help="XLA CPU threads (default 1, as a real-time loop runs; 0: XLA's "
-                             "default, one per core)")
+                        help="XLA CPU threads, with synchronous dispatch (default 1, as a "
+                             "real-time loop runs; 0: XLA's and JAX's defaults)")
     args = parser.parse_args()
     if args.threads:
         configure_cpu(args.threads)  # before the first computation
@@ -75,7 +75,7 @@ def main() -> None:
         )
     cpu = cpu_configuration()
     print(f"(XLA CPU pool: {cpu['threads']} thread(s), single-kernel loops "
-          f"{cpu['single_kernel_loops']})")
+          f"{cpu['single_kernel_loops']}, synchronous dispatch {cpu['synchronous_dispatch']})")
     print(f"(cores: {machine['cpus']}, load average {machine['load_average_1_5_15']} at "
           f"start; median of {args.repeats} closed-loop cycles after compilation, the plain "
           "ones replaying the adaptive runs' states and estimates; "

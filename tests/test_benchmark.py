@@ -63,8 +63,9 @@ def test_quick_bench_writes_consistent_json(quick_results):
     assert r["machine"]["cpus"] >= 1 and len(r["machine"]["load_average_1_5_15"]) == 3
     # the runtime the cycles ran under; in this test process the pool is pytest's
     cpu = r["cpu_runtime"]
-    assert set(cpu) == {"single_kernel_loops", "small_loop_bytes", "threads", "threads_from"}
-    assert cpu["threads"] >= 1
+    assert set(cpu) == {"single_kernel_loops", "small_loop_bytes", "threads", "threads_from",
+                        "synchronous_dispatch"}
+    assert cpu["threads"] >= 1 and isinstance(cpu["synchronous_dispatch"], bool)
     assert r["studies"]["run"] is False and "not run" in r["studies"]["note"]
     assert "baseline" not in r
 

@@ -58,13 +58,16 @@ def test_import_asap_turned_single_kernel_loops_on():
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA CPU runtime settings")
 def test_runtime_settings_take_effect_and_leave_the_numbers():
-    """One pool thread and single-kernel loops, against neither, in fresh processes:
+    """One pool thread, synchronous dispatch and single-kernel loops, against none of
+    them, in fresh processes:
     the settings are in effect where asked for, and the plan is the same to round-off."""
     tuned = run_plan(1)
     default = run_plan(0, ASAP_KEEP_XLA_FLAGS="1")
     assert tuned["cpu"]["threads"] == 1 and tuned["cpu"]["threads_from"] == "NPROC"
     assert tuned["cpu"]["single_kernel_loops"] is True
+    assert tuned["cpu"]["synchronous_dispatch"] is True
     assert default["cpu"]["single_kernel_loops"] is False
+    assert default["cpu"]["synchronous_dispatch"] is False
     assert default["cpu"]["small_loop_bytes"] is None
     for key in ("rho", "omega", "changes"):
         a, b = np.asarray(tuned[key]), np.asarray(default[key])
@@ -104,8 +107,14 @@ def test_configure_cpu_errors(monkeypatch):
     for bad in (0, -1, 1.5, True, "1"):
         with pytest.raises(ValueError, match="threads must be a positive integer"):
             compilation.configure_cpu(bad)
+    for bad in (1, None, "yes"):
+        with pytest.raises(ValueError, match="synchronous must be True or False"):
+            compilation.configure_cpu(1, synchronous=bad)
     jax.numpy.zeros(1).block_until_ready()  # the backend has started in this process
     monkeypatch.setenv("NPROC", "3")
     with pytest.raises(RuntimeError, match="before the process's first JAX computation"):
         compilation.configure_cpu(2)
-    compilation.configure_cpu(3)  # what is in effect already: nothing to do
+    mode = compilation.cpu_configuration()["synchronous_dispatch"]
+    with pytest.raises(RuntimeError, match="dispatch are fixed"):
+        compilation.configure_cpu(3, synchronous=not mode)
+    compilation.configure_cpu(3, synchronous=mode)  # what is in effect: nothing to do

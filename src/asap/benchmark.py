@@ -1153,8 +1153,10 @@ def _format_cpu_runtime(cpu: dict | None) -> str:
         return "XLA CPU runtime: not recorded"
     loops = {True: f"on (loops under {cpu.get('small_loop_bytes')} bytes)", False: "off",
              None: "n/a (not the CPU)"}[cpu.get("single_kernel_loops")]
+    dispatch = {True: "synchronous", False: "asynchronous", None: "not recorded"}[
+        cpu.get("synchronous_dispatch")]
     return (f"XLA CPU runtime: {cpu.get('threads')} thread(s) in its pool "
-            f"({cpu.get('threads_from')}), single-kernel loops {loops}")
+            f"({cpu.get('threads_from')}), single-kernel loops {loops}, {dispatch} dispatch")
 
 
 def format_report(results: dict) -> str:

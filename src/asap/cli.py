@@ -184,9 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--cycles", type=int, default=None,
                        help="timed cycles per configuration (default 300, quick 30)")
     bench.add_argument("--threads", type=int, default=1,
-                       help="XLA CPU threads of the timing process (default 1, as a real-time "
-                            "loop runs; 0: XLA's default, one per core); studies run in "
-                            "fresh processes with XLA's default")
+                       help="XLA CPU threads of the timing process, with synchronous "
+                            "dispatch (default 1, as a real-time loop runs; 0: XLA's and "
+                            "JAX's defaults, one thread per core and asynchronous "
+                            "dispatch); studies run in fresh processes with the defaults")
     bench.add_argument("--no-progress", action="store_true", help="print only the report")
     bench.set_defaults(func=_bench)
     return parser

@@ -41,6 +41,13 @@ once, when JAX starts its CPU backend (the first computation of a process):
   simulations on several threads (the studies) should not, since its threads' programs
   would then queue for the one pool thread. ``asap bench`` times the cycles with one
   thread (``--threads``).
+* **synchronous dispatch.** JAX hands each CPU computation to a runtime thread and
+  returns at once; a real-time loop then waits for it, so every cycle pays a hand-off
+  between threads for nothing. :func:`configure_cpu` turns JAX's
+  ``jax_cpu_enable_async_dispatch`` off by default, and a cycle runs on the calling
+  thread (measured: the second-order adaptive glider cycle in closed loop, ten
+  compilations each, a median of 0.458 against 0.475 ms, and 0.453 to 0.473 ms
+  against 0.438 to 0.501 ms).
 
 :func:`cpu_configuration` reports what is in effect.
 """
@@ -104,32 +111,42 @@ def enable_single_kernel_loops() -> bool:
     return True
 
 
-def configure_cpu(threads: int) -> None:
-    """Size XLA's CPU thread pool to ``threads`` for this process.
+def configure_cpu(threads: int, synchronous: bool = True) -> None:
+    """Set up JAX's CPU backend for a process that runs one real-time control loop.
 
-    For a process that runs one real-time control loop, ``threads=1`` keeps a cycle on
-    one thread (see the module notes for the measurement). XLA reads the size from the
-    ``NPROC`` environment variable when JAX starts its CPU backend, so this must be
-    called before the process's first JAX computation.
+    ``threads`` sizes XLA's CPU thread pool: ``threads=1`` keeps a cycle on one thread.
+    With ``synchronous`` (the default), JAX runs each CPU computation on the calling
+    thread rather than handing it to a runtime thread (``jax_cpu_enable_async_dispatch``
+    off): a control loop waits for every cycle's result anyway. See the module notes for
+    the measurements. XLA reads the pool's size from the ``NPROC`` environment variable
+    and JAX the dispatch mode when JAX starts its CPU backend, so this must be called
+    before the process's first JAX computation.
 
     Raises
     ------
     ValueError
-        If ``threads`` is not a positive integer.
+        If ``threads`` is not a positive integer or ``synchronous`` not a bool.
     RuntimeError
-        If JAX's backends have already started (the pool exists; the call would have
-        no effect).
+        If JAX's backends have already started with other settings (the pool exists;
+        the call would have no effect).
     """
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    if not isinstance(synchronous, bool):
+        raise ValueError(f"synchronous must be True or False, got {synchronous!r}")
     if backend_started():
-        if os.environ.get("NPROC") == str(threads):
+        if os.environ.get("NPROC") == str(threads) and _synchronous() == synchronous:
             return
         raise RuntimeError(
             "configure_cpu must be called before the process's first JAX computation: "
-            "JAX's CPU backend has started and its thread pool is fixed"
+            "JAX's CPU backend has started and its thread pool and dispatch are fixed"
         )
     os.environ["NPROC"] = str(threads)
+    jax.config.update("jax_cpu_enable_async_dispatch", not synchronous)
+
+
+def _synchronous() -> bool:
+    return not bool(jax.config.read("jax_cpu_enable_async_dispatch"))
 
 
 def _probe_single_kernel_loops() -> bool | None:
@@ -151,7 +168,8 @@ def cpu_configuration() -> dict[str, Any]:
     ``single_kernel_loops``: whether a loop of 4 KiB compiles into one function (probed;
     ``None`` off the CPU); ``small_loop_bytes``: the limit asked for in ``XLA_FLAGS``
     (``None``: XLA's default); ``threads``: the CPU pool's size (``NPROC``, else the
-    usable cores).
+    usable cores); ``synchronous_dispatch``: whether CPU computations run on the
+    calling thread.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     asked = None
@@ -169,4 +187,5 @@ def cpu_configuration() -> dict[str, Any]:
         "small_loop_bytes": asked,
         "threads": int(nproc) if from_nproc else cores,
         "threads_from": "NPROC" if from_nproc else "usable cores",
+        "synchronous_dispatch": _synchronous(),
     }
