@@ -24,7 +24,8 @@ def test_indexing_stacking_elementwise_and_reductions_are_followed_element_by_el
         picked = jax.jit(lambda v: 2.0 * v)(jnp.broadcast_to(x[1], (2,)))
         gated = jnp.where(x > 0.0, x, 0.0)
         turned = x.reshape(2, 2).T[0]
-        return jnp.concatenate([pair, strided, picked, gated, jnp.flip(x[:2]), turned])
+        total = jnp.sum(x.reshape(2, 2)[:, 1:], axis=(0, 1))[None]  # two axes at once
+        return jnp.concatenate([pair, strided, picked, gated, jnp.flip(x[:2]), turned, total])
 
     expected = np.array(
         [
@@ -42,6 +43,7 @@ def test_indexing_stacking_elementwise_and_reductions_are_followed_element_by_el
             [1, 0, 0, 0],
             [1, 0, 0, 0],  # reshape and transpose: column 0 of [[a, b], [c, d]]
             [0, 0, 1, 0],
+            [0, 1, 0, 1],  # b + d
         ],
         dtype=bool,
     )

@@ -47,7 +47,8 @@ once, when JAX starts its CPU backend (the first computation of a process):
   ``jax_cpu_enable_async_dispatch`` off by default, and a cycle runs on the calling
   thread (measured: the second-order adaptive glider cycle in closed loop, ten
   compilations each, a median of 0.458 against 0.475 ms, and 0.453 to 0.473 ms
-  against 0.438 to 0.501 ms).
+  against 0.438 to 0.501 ms; the cart-pendulum's adaptive overhead in pairs fell from
+  +15 % to +4 to +6 % at first order).
 
 :func:`cpu_configuration` reports what is in effect.
 """

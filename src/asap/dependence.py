@@ -97,10 +97,10 @@ def _structural(name: str, params: dict, operands: list, shape) -> np.ndarray | 
             expanded[dim] = size
         return np.broadcast_to(x.reshape(expanded), shape).copy()
     if name in _REDUCTIONS and len(operands) == 1:
-        axes = tuple(params["axes"])
-        if not axes:
-            return x.copy()
-        return _or.reduce(x, axis=axes)
+        out = x
+        for axis in sorted(params["axes"], reverse=True):  # an object ufunc reduces one axis
+            out = _or.reduce(out, axis=axis)
+        return out
     return None
 
 
