@@ -1,5 +1,9 @@
 """The adaptive loop of Fig. 2 on the cart-pendulum with an unknown length and cart damping."""
 
+import re
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -70,11 +74,6 @@ def test_cycle_state_keeps_its_types(coupled_system, coupled_cost):
 def test_the_realtime_cycle_leaves_out_the_excitation_it_does_not_report():
     # the excitation is an eigendecomposition per group: step() returns only the
     # control, so its compiled cycle must not contain one; the cycle with its info does
-    import re
-
-    import jax
-    import jax.numpy as jnp
-
     system = cart_pendulum()
     sac = asap.SAC(system, swing_up_cost(), 0.3, TS, order=1, R=R)
     lp = LinearParameterisation(system, joint=True)  # one group of 3: no closed form

@@ -54,14 +54,8 @@ def _union(masks) -> int:
     return total
 
 
-def _filled(shape, bits: int) -> np.ndarray:
-    out = np.empty(shape, dtype=object)
-    out.fill(bits)
-    return out
-
-
 def _elementwise(operands, shape) -> np.ndarray:
-    out = _filled(shape, 0)
+    out = np.full(shape, 0, dtype=object)
     for mask in operands:
         out = _or(out, np.broadcast_to(mask, shape))
     return out
@@ -122,11 +116,11 @@ def _propagate(closed: ClosedJaxpr, inputs: list[np.ndarray]) -> list[np.ndarray
 
     def read(atom) -> np.ndarray:
         if isinstance(atom, Literal):
-            return _filled(np.shape(atom.val), 0)
+            return np.full(np.shape(atom.val), 0, dtype=object)
         return masks[atom]
 
     for var, const in zip(jaxpr.constvars, closed.consts, strict=True):
-        masks[var] = _filled(np.shape(const), 0)
+        masks[var] = np.full(np.shape(const), 0, dtype=object)
     for var, mask in zip(jaxpr.invars, inputs, strict=True):
         masks[var] = mask
     for eqn in jaxpr.eqns:
@@ -142,7 +136,7 @@ def _propagate(closed: ClosedJaxpr, inputs: list[np.ndarray]) -> list[np.ndarray
                 if out is not None:
                     out = np.asarray(out, dtype=object).reshape(shapes[0])
             outs = [out] if out is not None else [
-                _filled(shape, _union(operands)) for shape in shapes
+                np.full(shape, _union(operands), dtype=object) for shape in shapes
             ]
         for var, mask in zip(eqn.outvars, outs, strict=True):
             masks[var] = mask
@@ -174,7 +168,7 @@ def jacobian_pattern(fn: Callable, *args, argnum: int = 0) -> np.ndarray:
                 bits = np.array([1 << i for i in range(size)], dtype=object).reshape(shape)
                 inputs.append(bits)
             else:
-                inputs.append(_filled(shape, 0))
+                inputs.append(np.full(shape, 0, dtype=object))
     outputs = _propagate(closed, inputs)
     rows = [int(b) for out in outputs for b in np.asarray(out).ravel()]
     return np.array([[(row >> i) & 1 == 1 for i in range(size)] for row in rows], dtype=bool)
