@@ -70,18 +70,21 @@ def extended_field(system: System, cost: Cost, theta):
     return field
 
 
-def step_map(system: System, cost: Cost, theta, dt, with_stages: bool = False):
+def step_map(
+    system: System, cost: Cost, theta, dt, with_stages: bool = False, loop_stages: bool = False
+):
     """One RK4 prediction step ``(x, t, u) -> (x_next, running cost accrued)``.
 
     With ``with_stages``, also the four stage points of the step, ``(4, n)``, which
-    :func:`adjoints` differentiates at.
+    :func:`adjoints` differentiates at. ``loop_stages`` runs the four stages as a loop
+    (:func:`asap.integrators.rk4_stages`), which the nominal prediction does.
     """
     field = extended_field(system, cost, theta)
 
     def step(x, t, u):
         y, stages = rk4_stages(
             lambda yy, tt: field(yy[:-1], tt, u), jnp.concatenate([x, jnp.zeros(1, x.dtype)]),
-            t, dt,
+            t, dt, loop=loop_stages,
         )
         if with_stages:
             return y[:-1], y[-1], stages[:, :-1]

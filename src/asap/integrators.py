@@ -23,14 +23,23 @@ RK4_WEIGHTS = (1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0)
 
 
 def rk4_stages(
-    field: VectorField, y: jax.Array, t: jax.Array, dt: jax.Array
+    field: VectorField, y: jax.Array, t: jax.Array, dt: jax.Array, loop: bool = False
 ) -> tuple[jax.Array, jax.Array]:
     """One classical Runge-Kutta step and the points it evaluated ``field`` at.
 
     Returns ``(y_next, stages)`` with ``stages[i]`` the argument of the ``i``-th field
     evaluation, ``(4, ...)``: what the discrete adjoint of the step differentiates
     (:mod:`asap.adjoint`).
+
+    With ``loop``, the four stages run as a loop over one evaluation of ``field``, with
+    the tableau as the loop's data, rather than as four copies of it; the arithmetic is
+    the same, in the same order. Compiled, the field is then one copy rather than four:
+    the controller's prediction compiles in a third of the time at the same speed. In a
+    loop that is itself batched (the candidate search) the stage loop costs run time,
+    so it is the prediction's choice, not the default (the README's "Speed").
     """
+    if loop:
+        return _stage_loop(field, y, t, dt)
     k1 = field(y, t)
     y2 = y + 0.5 * dt * k1
     k2 = field(y2, t + 0.5 * dt)
@@ -44,6 +53,27 @@ def rk4_stages(
 def rk4_step(field: VectorField, y: jax.Array, t: jax.Array, dt: jax.Array) -> jax.Array:
     """One classical Runge-Kutta step of ``ydot = field(y, t)``."""
     return rk4_stages(field, y, t, dt)[0]
+
+
+_STAGE_SUMS = (1.0, 2.0, 2.0, 1.0)
+"""``6 b_i``: the step is ``y + dt/6 sum_i (6 b_i) k_i``, summed in the written-out order."""
+
+
+def _stage_loop(field: VectorField, y, t, dt):
+    """:func:`rk4_stages` as a loop over its four stages."""
+    nodes = jnp.asarray(RK4_NODES, dtype=y.dtype)
+    sums = jnp.asarray(_STAGE_SUMS, dtype=y.dtype)
+
+    def stage(i, carry):
+        total, k_previous, stages = carry
+        y_i = y + nodes[i] * dt * k_previous  # the first node is 0: the first point is y
+        k_i = field(y_i, t + nodes[i] * dt)
+        return total + sums[i] * k_i, k_i, stages.at[i].set(y_i)
+
+    zeros = jnp.zeros_like(y)
+    start = (zeros, zeros, jnp.zeros((4,) + y.shape, y.dtype))
+    total, _, stages = jax.lax.fori_loop(0, 4, stage, start)
+    return y + (dt / 6.0) * total, stages
 
 
 def integrate(

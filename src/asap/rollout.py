@@ -34,9 +34,11 @@ def rollout_costs(system, cost, theta, t0, x0, controls, dt, with_stages: bool =
 
     ``running[k]`` is the running cost accrued over step ``k``. With ``with_stages``,
     also the RK4 stage points of every step, ``(N, 4, n)``, for
-    :func:`asap.adjoint.adjoints`.
+    :func:`asap.adjoint.adjoints`. The stages of a step run as a loop
+    (:func:`asap.integrators.rk4_stages`), so the prediction compiles one copy of the
+    model rather than four.
     """
-    step = step_map(system, cost, theta, dt, with_stages=True)
+    step = step_map(system, cost, theta, dt, with_stages=True, loop_stages=True)
 
     def body(x, k):
         x_next, dj, stages = step(x, t0 + k * dt, controls[k])
