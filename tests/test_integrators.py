@@ -1,11 +1,11 @@
-"""asap.integrators: the RK4 step as a loop over its stages, against the written-out step."""
+"""asap.integrators: the RK4 step against its tableau, written out and as a loop over stages."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asap.integrators import RK4_NODES, integrate, rk4_stages, rk4_step
+from asap.integrators import RK4_NODES, RK4_WEIGHTS, integrate, rk4_stages, rk4_step
 
 
 def pendulum(y, t):
@@ -14,18 +14,6 @@ def pendulum(y, t):
 
 
 Y0 = jnp.array([1.2, -0.4])
-
-
-def classical_step(field, y, t, dt):
-    """The textbook RK4 step, written out: what the stage loop must reproduce."""
-    k1 = field(y, t)
-    y2 = y + 0.5 * dt * k1
-    k2 = field(y2, t + 0.5 * dt)
-    y3 = y + 0.5 * dt * k2
-    k3 = field(y3, t + 0.5 * dt)
-    y4 = y + dt * k3
-    k4 = field(y4, t + dt)
-    return y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), jnp.stack([y, y2, y3, y4])
 
 
 @pytest.mark.parametrize("loop", [False, True])
@@ -46,41 +34,47 @@ def test_rk4_is_fourth_order(loop):
 
 
 @pytest.mark.parametrize("loop", [False, True])
-def test_step_and_stages_are_the_written_out_step(loop):
+def test_step_and_stages_follow_the_tableau(loop):
+    # stage i is evaluated at y + c_i dt k_{i-1}, t + c_i dt; the step is y + dt sum b_i k_i
     t, dt = jnp.asarray(0.3), jnp.asarray(0.1)
-    y_next, stages = classical_step(pendulum, Y0, t, dt)
-    y_rk4, stages_rk4 = jax.jit(lambda y: rk4_stages(pendulum, y, t, dt, loop=loop))(Y0)
-    np.testing.assert_allclose(y_rk4, y_next, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(stages_rk4, stages, rtol=0, atol=1e-15)
-    assert stages_rk4.shape == (4, 2)
-    np.testing.assert_array_equal(stages_rk4[0], Y0)  # the first node is 0
-    assert RK4_NODES[0] == 0.0
+    y_next, stages = jax.jit(lambda y: rk4_stages(pendulum, y, t, dt, loop=loop))(Y0)
+    assert stages.shape == (4, 2)
+    np.testing.assert_array_equal(stages[0], Y0)
+    rates = [pendulum(stages[i], t + RK4_NODES[i] * dt) for i in range(4)]
+    for i in range(1, 4):
+        np.testing.assert_allclose(
+            stages[i], Y0 + RK4_NODES[i] * dt * rates[i - 1], rtol=0, atol=1e-15
+        )
+    expected = Y0 + dt * sum(b * k for b, k in zip(RK4_WEIGHTS, rates, strict=True))
+    np.testing.assert_allclose(y_next, expected, rtol=0, atol=1e-15)
     np.testing.assert_allclose(rk4_step(pendulum, Y0, t, dt), y_next, rtol=0, atol=1e-15)
+
+
+def test_stage_loop_is_the_written_out_step():
+    t, dt = jnp.asarray(0.3), jnp.asarray(0.1)
+    written_out = rk4_stages(pendulum, Y0, t, dt)
+    looped = jax.jit(lambda y: rk4_stages(pendulum, y, t, dt, loop=True))(Y0)
+    for a, b in zip(looped, written_out, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
 
 
 def test_stage_loop_differentiates_like_the_written_out_step():
     t, dt = 0.3, 0.1
 
-    def after_three(y0, step):
+    def after_three(y0, loop):
         y = y0
         for k in range(3):
-            y = step(pendulum, y, t + k * dt, dt)
+            y = rk4_stages(pendulum, y, t + k * dt, dt, loop=loop)[0]
         return jnp.sum(y**2)
 
-    def written_out(*args):
-        return classical_step(*args)[0]
-
     for derivative in (jax.grad, jax.hessian):
-        expected = derivative(lambda y: after_three(y, written_out))(Y0)
-        def looped_step(*args):
-            return rk4_stages(*args, loop=True)[0]
-
-        looped = derivative(lambda y: after_three(y, looped_step))(Y0)
-        np.testing.assert_allclose(looped, expected, rtol=1e-13, atol=1e-14)
+        written_out = derivative(lambda y: after_three(y, False))(Y0)
+        looped = derivative(lambda y: after_three(y, True))(Y0)
+        np.testing.assert_allclose(looped, written_out, rtol=1e-13, atol=1e-14)
 
 
 def test_integrate_returns_the_initial_point_and_every_step():
     ys = integrate(pendulum, Y0, 0.0, 0.05, 10)
     assert ys.shape == (11, 2)
     np.testing.assert_array_equal(ys[0], Y0)
-    np.testing.assert_allclose(ys[1], classical_step(pendulum, Y0, 0.0, 0.05)[0], atol=1e-15)
+    np.testing.assert_allclose(ys[1], rk4_step(pendulum, Y0, 0.0, 0.05), rtol=0, atol=1e-15)
