@@ -34,9 +34,10 @@ def rk4_stages(
     With ``loop``, the four stages run as a loop over one evaluation of ``field``, with
     the tableau as the loop's data, rather than as four copies of it; the arithmetic is
     the same, in the same order. Compiled, the field is then one copy rather than four:
-    the controller's prediction compiles in a third of the time at the same speed. In a
-    loop that is itself batched (the candidate search) the stage loop costs run time,
-    so it is the prediction's choice, not the default (the README's "Speed").
+    XLA compiled the glider's 30-step prediction in 0.18 s rather than 0.66 s, at the
+    same speed. Inside a loop that is itself batched (the candidate search) the stage
+    loop costs run time, so it is the prediction's choice, not the default (the README's
+    "Speed").
     """
     if loop:
         return _stage_loop(field, y, t, dt)
