@@ -56,7 +56,7 @@ def rk4_step(field: VectorField, y: jax.Array, t: jax.Array, dt: jax.Array) -> j
     return rk4_stages(field, y, t, dt)[0]
 
 
-_STAGE_SUMS = (1.0, 2.0, 2.0, 1.0)
+_STAGE_SUMS = tuple(6.0 * b for b in RK4_WEIGHTS)  # (1, 2, 2, 1), exactly in float64
 """``6 b_i``: the step is ``y + dt/6 sum_i (6 b_i) k_i``, summed in the written-out order."""
 
 
