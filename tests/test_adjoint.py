@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import asap
-from asap.adjoint import adjoints, step_map
+from asap.adjoint import adjoints
 from asap.models import cart_pendulum, glider
-from asap.rollout import rollout_cost, rollout_costs
+from asap.prediction import rollout_cost, rollout_costs, step_map
 
 HORIZON_STEPS = 12
 DT = 0.1

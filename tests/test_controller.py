@@ -16,7 +16,7 @@ from asap.insertion import (
     symmetric_solve,
 )
 from asap.models import cart_pendulum
-from asap.rollout import rollout_cost
+from asap.prediction import rollout_cost
 
 HORIZON = 1.0
 TS = 0.01

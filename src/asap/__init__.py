@@ -20,9 +20,11 @@ from asap.controller import SAC, Plan  # noqa: E402
 from asap.cost import Cost, QuadraticTrackingCost  # noqa: E402
 from asap.simulation import SimulationResult, simulate, simulate_batch  # noqa: E402
 from asap.system import NotControlAffineError, System  # noqa: E402
+from asap.version import __version__  # noqa: E402
 
 __all__ = [
     "SAC",
+    "__version__",
     "AdaptiveSAC",
     "Cost",
     "NotControlAffineError",
@@ -34,4 +36,3 @@ __all__ = [
     "simulate_batch",
     "simulate_variants",
 ]
-__version__ = "0.1.0"

@@ -4,6 +4,11 @@ At each sample an :class:`~asap.estimation.OnlineEstimator` processes the measur
 state and the input held over the last period; its estimate becomes the parameter
 vector the SAC controller predicts with, eqs. (2)-(3), and synthesises with, eq. (10),
 in the same cycle (certainty equivalence).
+
+A run can also keep its initial parameters (``init_state(theta, adapt=False)``): the
+estimator still runs but SAC does not take its estimate. That is the paper's
+non-adaptive controller, or the oracle when ``theta`` is the truth, in the same compiled
+program as the adaptive one, so that the three variants of a study batch together.
 """
 
 from __future__ import annotations
@@ -18,13 +23,15 @@ from asap._validation import as_vector
 from asap.controller import SAC, ControllerState
 from asap.estimation import OnlineEstimator, OnlineState
 from asap.realtime import RealtimeMixin
+from asap.simulation import simulate
 
 
 class AdaptiveState(NamedTuple):
-    """The controller's and the estimator's state."""
+    """The controller's and the estimator's state, and whether the estimate is used."""
 
     controller: ControllerState
     estimator: OnlineState
+    adapt: jax.Array  # () bool: SAC plans with the estimate (else with its initial theta)
 
 
 class AdaptiveCycleInfo(NamedTuple):
@@ -37,6 +44,7 @@ class AdaptiveCycleInfo(NamedTuple):
     simulated_cost_change: jax.Array
     nominal_cost: jax.Array
     regularised: jax.Array
+    requested_control: jax.Array  # SAC's command before its input map
     theta: jax.Array  # (p,) the estimate used in this cycle
     prediction_error: jax.Array  # (rows,) a priori regression error eps, NaN if no update
     excitation: jax.Array  # (groups,) smallest eigenvalue of the windowed information
@@ -89,20 +97,29 @@ class AdaptiveSAC(RealtimeMixin):
     def ts(self) -> float:
         return self.controller.ts
 
-    def init_state(self, theta=None) -> AdaptiveState:
-        """Start from the initial estimate ``theta`` (default: the model's parameters)."""
+    @property
+    def sac(self) -> SAC:
+        """The single-action controller that plans."""
+        return self.controller
+
+    def init_state(self, theta=None, adapt: bool = True) -> AdaptiveState:
+        """Start from the initial estimate ``theta`` (default: the model's parameters).
+
+        With ``adapt=False`` SAC keeps ``theta`` throughout (the estimator still runs).
+        """
         theta = self.system.params if theta is None else as_vector(
             "theta", theta, self.system.n_params
         )
         return AdaptiveState(
             controller=self.controller.init_state(theta),
             estimator=self.estimator.init(jnp.asarray(theta)),
+            adapt=jnp.asarray(bool(adapt)),
         )
 
     def cycle(self, state: AdaptiveState, t, x):
         """Estimate from ``x``, then run one SAC cycle with the new estimate (pure)."""
         est = self.estimator.update(state.estimator, x, state.controller.last_control)
-        theta = self.estimator.estimate(est)
+        theta = jnp.where(state.adapt, self.estimator.estimate(est), state.controller.theta)
         cstate = state.controller._replace(theta=theta)
         cstate, u, info = self.controller.cycle(cstate, t, x)
         full = AdaptiveCycleInfo(
@@ -112,7 +129,20 @@ class AdaptiveSAC(RealtimeMixin):
             excitation=self.estimator.excitation(est),
             estimation_skipped=est.skipped,
         )
-        return AdaptiveState(cstate, est), u, full
+        return AdaptiveState(cstate, est, state.adapt), u, full
+
+    def sac_state(self, state: AdaptiveState) -> ControllerState:
+        """The planning part of a state (its ``theta`` is the estimate last used)."""
+        return state.controller
+
+    def last_control(self, state: AdaptiveState) -> jax.Array:
+        """The control applied over the previous sample: what the estimator regresses on."""
+        return state.controller.last_control
+
+    def with_applied_control(self, state: AdaptiveState, u) -> AdaptiveState:
+        """Record that the plant received ``u`` (a slow actuator): the estimator then
+        regresses on the input that acted, not on the command."""
+        return state._replace(controller=state.controller._replace(last_control=u))
 
     def step(self, t: float, x) -> np.ndarray:
         """The control to hold over ``[t, t + ts]``, after updating the estimates."""
@@ -129,8 +159,6 @@ class AdaptiveSAC(RealtimeMixin):
 
     def reset(self, theta=None) -> None:
         self._state = self.init_state(theta)
-
-
 
 
 VARIANTS = ("adaptive", "non-adaptive", "oracle")
@@ -156,8 +184,6 @@ def simulate_variants(
     a true value is 0); the adaptive run also holds ``prediction_error`` and
     ``excitation`` (see :class:`AdaptiveCycleInfo`).
     """
-    from asap.simulation import simulate
-
     theta0 = as_vector("theta0", theta0, adaptive.system.n_params)
     truth = np.asarray(plant.params)
     runs = {

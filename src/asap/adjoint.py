@@ -56,41 +56,9 @@ import jax.numpy as jnp
 
 from asap._linalg import congruence, matmul, put, take, transpose_times
 from asap.cost import Cost
-from asap.integrators import RK4_NODES, RK4_WEIGHTS, rk4_stages
+from asap.integrators import RK4_NODES, RK4_WEIGHTS
+from asap.prediction import step_map
 from asap.system import System
-
-
-def extended_field(system: System, cost: Cost, theta):
-    """``(x, t, u) -> (f(x, u, theta), l(x, t))``: the state's rate and the running
-    cost's, integrated together so that the cost (3) has the prediction's accuracy."""
-
-    def field(x, t, u):
-        return jnp.concatenate([system.f(x, u, theta), cost.running_cost(x, t)[None]])
-
-    return field
-
-
-def step_map(
-    system: System, cost: Cost, theta, dt, with_stages: bool = False, loop_stages: bool = False
-):
-    """One RK4 prediction step ``(x, t, u) -> (x_next, running cost accrued)``.
-
-    With ``with_stages``, also the four stage points of the step, ``(4, n)``, which
-    :func:`adjoints` differentiates at. ``loop_stages`` runs the four stages as a loop
-    (:func:`asap.integrators.rk4_stages`), which the nominal prediction does.
-    """
-    field = extended_field(system, cost, theta)
-
-    def step(x, t, u):
-        y, stages = rk4_stages(
-            lambda yy, tt: field(yy[:-1], tt, u), jnp.concatenate([x, jnp.zeros(1, x.dtype)]),
-            t, dt, loop=loop_stages,
-        )
-        if with_stages:
-            return y[:-1], y[-1], stages[:, :-1]
-        return y[:-1], y[-1]
-
-    return step
 
 
 def _widen(a: jax.Array, indices, size: int, axis: int) -> jax.Array:
@@ -115,7 +83,7 @@ def adjoints(
     ``xs`` are the nominal states on the uniform grid ``times`` (``N + 1`` points) and
     ``controls[k]`` the nominal control held over step ``k``; ``stages`` are the RK4
     stage points of each step, ``(N, 4, n)``, as the prediction computed them
-    (:func:`asap.rollout.rollout_costs`), recomputed from ``xs`` if not given. Returns
+    (:func:`asap.prediction.rollout_costs`), recomputed from ``xs`` if not given. Returns
     ``(rho, omega)``, ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None`` for
     first order).
     """

@@ -4,7 +4,8 @@ A controller cycle is about a thousand small kernels (the sequential prediction 
 candidate loops) and a few batched derivative passes over the ``4 N`` RK4 stage
 points. XLA's CPU defaults are tuned for large arrays; three of them cost more than
 they save at these sizes (measured on this project's 2-core machine, jax 0.10, the
-second-order glider cycle and its closed loop; the README gives the figures):
+second-order glider cycle and its closed loop; the documentation's design notes give
+the figures):
 
 * ``xla_cpu_use_fusion_emitters``: the newer fusion emitters compile the cycle in
   about 1.5 times the time at the same speed, so they are off;
@@ -56,7 +57,9 @@ once, when JAX starts its CPU backend (the first computation of a process):
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -73,6 +76,56 @@ COMPILER_OPTIONS: dict[str, Any] = {
 def jit(fun: Callable, **kwargs) -> Callable:
     """``jax.jit(fun, **kwargs)`` compiled with :data:`COMPILER_OPTIONS`."""
     return jax.jit(fun, compiler_options=dict(COMPILER_OPTIONS), **kwargs)
+
+
+def compile_lowered(lowered: jax.stages.Lowered, compiler_options: Mapping[str, Any] | None):
+    """Compile a lowered program with ``compiler_options``, dropping them (with a
+    warning) if this XLA does not know one of them."""
+    if not compiler_options:
+        return lowered.compile()
+    try:
+        return lowered.compile(compiler_options=dict(compiler_options))
+    except Exception as exc:  # noqa: BLE001 - XLA reports unknown options as a runtime error
+        if "compile option" not in str(exc).lower():
+            raise
+        warnings.warn(
+            f"ignoring compiler_options {dict(compiler_options)}: {exc}", stacklevel=3
+        )
+        return lowered.compile()
+
+
+def strongly_typed(tree: Any) -> Any:
+    """``tree`` without weak types.
+
+    Some initial states hold weakly typed leaves (Python scalars turned into arrays);
+    a program compiled ahead of time for them refuses the strongly typed state it
+    returns, and a jitted one would compile again inside a timed loop.
+    """
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.asarray(a).dtype), tree)
+
+
+DEFAULT_CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "asap" / "xla"
+"""Where the studies, ``asap sweep`` and a real-time process keep compiled programs."""
+
+
+def enable_compilation_cache(cache_dir: str | os.PathLike | None = DEFAULT_CACHE_DIR) -> str | None:
+    """Keep compiled programs on disk (JAX's persistent cache).
+
+    A later process that compiles the same program (a real-time controller's first
+    ``step()``, a study run again) then loads XLA's part from the folder instead of
+    compiling it; the tracing is still paid. Does nothing when ``cache_dir`` is
+    ``None`` or a cache is already configured. Returns the folder in use.
+    """
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return str(current)
+    if cache_dir is None:
+        return None
+    path = Path(cache_dir)
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return str(path)
 
 
 SMALL_LOOP_BYTES = 1 << 20

@@ -32,8 +32,9 @@ the cart-pendulum up).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -44,8 +45,15 @@ from asap.adjoint import adjoints
 from asap.compilation import jit
 from asap.cost import Cost, QuadraticTrackingCost
 from asap.insertion import QuadraticModel, first_order_action, local_model, second_order_action
+from asap.prediction import rollout_costs
 from asap.realtime import RealtimeMixin
-from asap.rollout import rollout_costs, tail_cost
+from asap.search import (
+    application_time,
+    application_time_criterion,
+    duration_search,
+    needle,
+    needle_cost_change,
+)
 from asap.system import System
 
 NominalMode = Literal["zero", "last"]
@@ -133,6 +141,33 @@ class CycleInfo(NamedTuple):
     simulated_cost_change: jax.Array
     nominal_cost: jax.Array
     regularised: jax.Array
+    requested_control: jax.Array  # SAC's command before the input map (the control without one)
+
+
+class Controller(Protocol):
+    """What a closed loop needs of a controller (:class:`SAC` and
+    :class:`~asap.AdaptiveSAC` are controllers).
+
+    A controller is a pure cycle over an explicit state, so that a run compiles into
+    one program and batches with ``jax.vmap``; :func:`asap.simulate`,
+    :func:`asap.simulate_batch` and the benchmarks use only what is listed here.
+    """
+
+    system: System  # the model it plans with
+    cost: Cost
+    ts: float
+
+    def init_state(self, theta=None) -> Any:
+        """The state at the start of a run, planning with ``theta``."""
+
+    def cycle(self, state, t, x) -> tuple[Any, jax.Array, Any]:
+        """``(state, t, x) -> (state, u, info)``: one sampling period, pure."""
+
+    def last_control(self, state) -> jax.Array:
+        """The control applied over the previous sample (where an actuator starts)."""
+
+    def with_applied_control(self, state, u) -> Any:
+        """The state told that the plant received ``u``, not the command."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,8 +187,8 @@ class SACSettings:
 class SAC(RealtimeMixin):
     """First- or second-order sequential action control of a :class:`~asap.System`.
 
-    Parameters
-    ----------
+    Main arguments
+    --------------
     system:
         The model the controller predicts with (its ``params`` are the controller's
         parameter values unless ``theta`` is given to :meth:`plan`).
@@ -168,6 +203,14 @@ class SAC(RealtimeMixin):
         SAC (Ansari & Murphey, IEEE T-RO 2016).
     R:
         Control weight, symmetric positive definite ``(m, m)`` (a scalar is ``R I``).
+        It weighs the action in (10); first-order SAC's action is set mostly by
+        ``desired_sensitivity``.
+    nominal:
+        The default control, where no action is committed: ``"zero"``, ``"last"``
+        (the control applied over the previous sample) or a constant vector.
+
+    Other arguments
+    ---------------
     steps_per_sample:
         Prediction steps per sampling period (RK4 step ``dt = ts / steps_per_sample``).
     max_duration:
@@ -179,11 +222,14 @@ class SAC(RealtimeMixin):
         the whole horizon. 0 applies every action at once.
     tau_exponent:
         beta of the application-time criterion ``||u|| + dJ/dlambda + (t - t0)^beta``.
-    nominal:
-        The default control, where no action is committed: ``"zero"``, ``"last"``
-        (the control applied over the previous sample) or a constant vector.
     desired_sensitivity:
         First order only: ``alpha_d = desired_sensitivity * J(u1)`` (gamma < 0).
+    input_map:
+        An actuator map ``u -> u`` (jittable, idempotent): what the plant can realise of
+        a command, such as the robotic fish's projection onto its reachable inputs. The
+        mapped command is what a cycle returns, what the committed plan holds from then
+        on (so the next predictions assume the inputs that really act) and what an
+        estimator regresses on; the command itself is ``info.requested_control``.
     """
 
     def __init__(
@@ -202,6 +248,7 @@ class SAC(RealtimeMixin):
         tau_exponent: float = 1.6,
         nominal: NominalMode | np.ndarray = "zero",
         desired_sensitivity: float = -5.0,
+        input_map: Callable[[jax.Array], jax.Array] | None = None,
     ) -> None:
         if not isinstance(system, System):
             raise TypeError(f"system must be an asap.System, got {type(system).__name__}")
@@ -212,6 +259,8 @@ class SAC(RealtimeMixin):
                 f"cost has {cost.n_states} states but system has {system.n_states}"
             )
         cost.check(system.n_states)
+        if input_map is not None and not callable(input_map):
+            raise TypeError(f"input_map must be callable, got {input_map!r}")
         if order not in (1, 2):
             raise ValueError(f"order must be 1 or 2, got {order!r}")
         ts = as_positive("ts", ts)
@@ -240,6 +289,7 @@ class SAC(RealtimeMixin):
                 durations.append(steps)
         self.system = system
         self.cost = cost
+        self.input_map = input_map
         self.horizon = horizon_steps * dt
         self.ts = ts
         self.order = int(order)
@@ -334,43 +384,33 @@ class SAC(RealtimeMixin):
 
         # application time: the SAC literature's criterion over the search window;
         # actions start on sample boundaries so that each sample holds one value
-        elapsed = times - t0
-        criterion = jnp.linalg.norm(saturated, axis=1) + grad + elapsed**s.tau_exponent
-        k_all = jnp.arange(N + 1)
-        in_window = (
-            (k_all <= s.tau_window_steps) & (k_all < N) & (k_all % s.samples_per_step == 0)
-        )
-        k_tau = jnp.argmin(jnp.where(in_window, criterion, jnp.inf))
+        criterion = application_time_criterion(times, t0, saturated, grad, s.tau_exponent)
+        k_tau = application_time(criterion, s.tau_window_steps, s.samples_per_step)
         tau = times[k_tau]
 
         # duration: backtracking on the simulated cost
         steps = jnp.asarray(s.duration_steps)
         lams = steps * dt
-        k_step = jnp.arange(N)
-
-        def needle(n_steps, u):
-            on = (k_step >= k_tau) & (k_step < k_tau + n_steps)
-            return jnp.where(on[:, None], u[None, :], nominal_controls)
 
         def candidate(n_steps, lam):
             u_raw, _ = action(k_tau, lam)
             u = jnp.clip(u_raw, lower, upper)
-            tail = tail_cost(system, cost, theta, t0, k_tau, xs[k_tau], needle(n_steps, u), dt)
+            change = needle_cost_change(
+                system, cost, theta, t0, k_tau, xs[k_tau], nominal_controls, n_steps, u, dt,
+                tail0[k_tau],
+            )
             predicted = lam * jnp.sum(h_rho[k_tau] * (u - u1[k_tau]))
             if second:
                 at_tau = jax.tree_util.tree_map(lambda a: a[k_tau], model)
                 predicted = predicted + 0.5 * lam**2 * at_tau(u)
-            return u, predicted, tail - tail0[k_tau]
+            return u, predicted, change
 
-        # every duration is simulated in one batched pass (a loop over candidates
-        # would repeat the sequential horizon up to K times when nothing improves);
-        # the longest that improves is chosen
-        values, predicted, simulated = jax.vmap(candidate)(steps, lams)
-        threshold = -1e-12 * (1.0 + jnp.abs(J0))
-        improves = simulated < threshold
-        accepted = jnp.any(improves)
-        j = jnp.argmax(improves)  # the first (longest) that improves
-        controls = jnp.where(accepted, needle(steps[j], values[j]), nominal_controls)
+        found = duration_search(candidate, steps, lams, J0)
+        values, predicted, simulated = found.values, found.predicted, found.simulated
+        accepted, j = found.accepted, found.index
+        controls = jnp.where(
+            accepted, needle(nominal_controls, k_tau, steps[j], values[j]), nominal_controls
+        )
         return Plan(
             times=times,
             nominal_controls=nominal_controls,
@@ -412,6 +452,12 @@ class SAC(RealtimeMixin):
     def cycle(self, state: ControllerState, t, x) -> tuple[ControllerState, jax.Array, CycleInfo]:
         """One pure, jittable controller cycle: ``(state, t, x) -> (state, u, info)``."""
         plan = self._plan_impl(state.theta, t, x, state.planned)
+        state = self.advance(state, plan)
+        u = plan.applied_control
+        if self.input_map is not None:
+            # the map is idempotent, so mapping the receded plan also maps its fill
+            u = self.input_map(plan.applied_control)
+            state = state._replace(last_control=u, planned=jax.vmap(self.input_map)(state.planned))
         info = CycleInfo(
             accepted=plan.accepted,
             application_time=plan.application_time,
@@ -420,8 +466,28 @@ class SAC(RealtimeMixin):
             simulated_cost_change=plan.simulated_cost_change,
             nominal_cost=plan.nominal_cost,
             regularised=jnp.any(plan.regularised),
+            requested_control=plan.applied_control,
         )
-        return self.advance(state, plan), plan.applied_control, info
+        return state, u, info
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def sac(self) -> SAC:
+        """The single-action controller that plans: this one."""
+        return self
+
+    def sac_state(self, state: ControllerState) -> ControllerState:
+        """The planning part of a state: all of it."""
+        return state
+
+    def last_control(self, state: ControllerState) -> jax.Array:
+        """The control applied over the previous sample."""
+        return state.last_control
+
+    def with_applied_control(self, state: ControllerState, u) -> ControllerState:
+        """Record that the plant received ``u`` over the last sample (a slow actuator
+        did not follow the command); the committed plan keeps the commands."""
+        return state._replace(last_control=u)
 
     # ------------------------------------------------------------------ user API
     def _check_point(self, t, x) -> tuple[jax.Array, jax.Array]:

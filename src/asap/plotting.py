@@ -19,7 +19,7 @@ from asap._io import write_atomic
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
-    from asap.simulation import SimulationResult
+    from asap.simulation.result import SimulationResult
 
 
 def pyplot():
@@ -37,14 +37,16 @@ def save_figure(
 ) -> list[Path]:
     """Save ``fig`` as ``path`` with each suffix in ``formats``, atomically.
 
-    ``path`` may carry a suffix; it is replaced by each format's. Returns the files.
+    ``path`` may end in an image suffix (``.png``, ``.svg``, ``.pdf``), which is replaced
+    by each format's; any other name has the suffix appended, so that a name with dots
+    of its own (``R0.05``) is kept whole. Returns the files.
     """
     base = Path(path)
-    if base.suffix.lstrip(".") in ("png", "svg", "pdf"):
+    if base.suffix.lstrip(".").lower() in ("png", "svg", "pdf"):
         base = base.with_suffix("")
     written = []
     for fmt in formats:
-        target = base.with_suffix(f".{fmt}")
+        target = base.with_name(f"{base.name}.{fmt}")
         written.append(
             write_atomic(target, lambda p, fmt=fmt: fig.savefig(p, format=fmt, dpi=dpi))
         )

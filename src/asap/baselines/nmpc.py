@@ -40,13 +40,15 @@ from typing import Any, Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from asap._validation import as_bounds, as_names, as_positive, as_symmetric, as_vector
-from asap.benchmark import strongly_typed
+from asap.actuators import as_rate_limits
+from asap.compilation import strongly_typed
 from asap.cost import Cost, QuadraticTrackingCost
 from asap.estimation import OnlineEstimator
 from asap.models.glider import SPEED_EPSILON, glider_dynamics
-from asap.simulation import SimulationResult, _result, as_rate_limits, plant_step
+from asap.simulation import SimulationResult, build_result, plant_step
 from asap.system import System
 
 CasadiDynamics = Callable[[Any, Any, Any], Any]
@@ -551,11 +553,6 @@ def _shift(values: np.ndarray, blocks: Sequence[tuple[int, int]]) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- closed loop
-# the estimator's state has weakly typed leaves in some places (``init``'s counters,
-# ``update``'s ``eps``): a jitted function fed its own output would compile again
-# inside the timed loop
-_strongly_typed = strongly_typed
-
 
 class NMPCInfo(NamedTuple):
     """Per-sample record of :func:`run_nmpc` (stacked into ``result.info``)."""
@@ -674,10 +671,13 @@ def run_nmpc(
 
         @jax.jit
         def update(state, x, u):
-            state = _strongly_typed(estimator.update(state, x, u))
+            state = strongly_typed(estimator.update(state, x, u))
             return state, estimator.estimate(state), state.eps
 
-        est_state = _strongly_typed(estimator.init(theta))
+        # the estimator's state has weakly typed leaves in some places (``init``'s
+        # counters, ``update``'s ``eps``): a jitted function fed its own output would
+        # compile again inside the timed loop
+        est_state = strongly_typed(estimator.init(theta))
         jax.block_until_ready(update(est_state, jnp.asarray(x0), jnp.asarray(actuator)))
     # compile outside the timed loop
     jax.block_until_ready(step(0.0, jnp.asarray(x0), jnp.asarray(actuator)))
@@ -686,8 +686,6 @@ def run_nmpc(
 
     iterator = range(K)
     if progress:
-        from tqdm.auto import tqdm
-
         iterator = tqdm(iterator, desc="run_nmpc", unit="step", leave=False)
     x = x0
     xs, us, commands, dcosts, bads, cycle_times, records = [], [], [], [], [], [], []
@@ -758,22 +756,9 @@ def run_nmpc(
     }
     if meta:
         meta_all.update(dict(meta))
-    return _result(
-        plant=plant,
-        cost=cost,
-        ts=ts,
-        K=K,
-        substeps=substeps,
-        engine="loop",
-        timing="per-cycle",
-        x0=x0,
-        xs=np.stack(xs),
-        us=np.stack(us),
-        dcosts=np.asarray(dcosts),
-        infos=infos,
-        bads=np.asarray(bads),
-        cycle_times=np.asarray(cycle_times),
-        meta=meta_all,
-        commands=None if rates is None else np.stack(commands),
-        rates=rates,
+    return build_result(
+        plant, cost, ts, x0, np.stack(xs), np.stack(us), np.asarray(dcosts), infos,
+        np.asarray(bads), np.asarray(cycle_times), substeps=substeps, engine="loop",
+        timing="per-cycle", meta=meta_all,
+        commands=None if rates is None else np.stack(commands), rate_limits=rates,
     )

@@ -5,9 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import asap
-from asap.adjoint import extended_field
 from asap.models import glider
-from asap.rollout import rollout_costs, tail_cost
+from asap.prediction import extended_field, rollout_costs, tail_cost
 
 STEPS, DT = 20, 0.1
 

@@ -1,13 +1,51 @@
-"""Prediction: the trajectory and cost (3) under a piecewise-constant control."""
+"""Prediction, eqs. (2)-(3): the trajectory and the cost under a piecewise-constant control.
+
+The state and the running cost are integrated together with RK4 (:func:`step_map`), so
+that the cost has the prediction's accuracy; the adjoints (:mod:`asap.adjoint`) are the
+exact derivatives of this discrete prediction.
+"""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-from asap.adjoint import step_map
 from asap.cost import Cost
+from asap.integrators import rk4_stages
 from asap.system import System
+
+
+def extended_field(system: System, cost: Cost, theta):
+    """``(x, t, u) -> (f(x, u, theta), l(x, t))``: the state's rate and the running
+    cost's, integrated together so that the cost (3) has the prediction's accuracy."""
+
+    def field(x, t, u):
+        return jnp.concatenate([system.f(x, u, theta), cost.running_cost(x, t)[None]])
+
+    return field
+
+
+def step_map(
+    system: System, cost: Cost, theta, dt, with_stages: bool = False, loop_stages: bool = False
+):
+    """One RK4 prediction step ``(x, t, u) -> (x_next, running cost accrued)``.
+
+    With ``with_stages``, also the four stage points of the step, ``(4, n)``, which
+    :func:`asap.adjoint.adjoints` differentiates at. ``loop_stages`` runs the four stages as a loop
+    (:func:`asap.integrators.rk4_stages`), which the nominal prediction does.
+    """
+    field = extended_field(system, cost, theta)
+
+    def step(x, t, u):
+        y, stages = rk4_stages(
+            lambda yy, tt: field(yy[:-1], tt, u), jnp.concatenate([x, jnp.zeros(1, x.dtype)]),
+            t, dt, loop=loop_stages,
+        )
+        if with_stages:
+            return y[:-1], y[-1], stages[:, :-1]
+        return y[:-1], y[-1]
+
+    return step
 
 
 def rollout(

@@ -1,0 +1,293 @@
+"""The closed loop: a controller against a plant with its own (true) parameters.
+
+The plant is integrated with RK4 on ``substeps`` steps per sampling period under a
+zero-order hold of the applied control, together with the running cost, so that the
+reported tracking cost is the integral of eq. (3)'s integrand along the true motion.
+
+Actuators can be made slow with ``rate_limits`` (:func:`asap.actuators.apply_rate_limits`):
+the control the plant receives then moves toward the commanded one by at most
+``rate * ts`` per sample, and the controller is told where the actuator really is
+(:meth:`~asap.controller.Controller.with_applied_control`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from asap._validation import as_positive, as_vector
+from asap.actuators import apply_rate_limits, as_rate_limits
+from asap.compilation import jit
+from asap.controller import Controller
+from asap.cost import Cost
+from asap.simulation.plant import plant_step
+from asap.simulation.result import SimulationResult, build_result
+from asap.system import System
+
+
+def closed_loop_steps(
+    controller: Controller,
+    plant: System,
+    cost: Cost,
+    plant_theta,
+    substeps: int,
+    rate_limits: np.ndarray | None = None,
+):
+    """The closed loop as a resumable map ``(carry, times) -> (carry, trajectory)``.
+
+    ``carry = (controller_state, x, diverged, actuator)``: what one sample hands to the
+    next, so that a long run can be cut into chunks (e.g. for a progress bar) with the
+    same result. The trajectory is ``(xs, us, dcosts, infos, bads, commands)``: the
+    plant states after each sample, the controls the plant received, the running-cost
+    increments, the controller's per-cycle info, the divergence flags and the
+    controls the controller commanded (equal to ``us`` without ``rate_limits``).
+    Jittable and vmappable over runs.
+    """
+    ts = controller.ts
+    step = None if rate_limits is None else jnp.asarray(np.asarray(rate_limits) * ts)
+
+    def run(carry, times):
+        def body(carry, t):
+            state, x, bad, actuator = carry
+            state_new, command, info = controller.cycle(state, t, x)
+            if step is None:
+                u = command
+            else:
+                u = apply_rate_limits(actuator, command, step)
+                state_new = controller.with_applied_control(state_new, u)
+            x_next, dcost = plant_step(plant, cost, plant_theta, t, x, u, ts, substeps)
+            finite = jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u))
+            bad_new = bad | ~finite
+            # freeze a diverged run rather than let NaN travel on
+            x_next = jnp.where(bad_new, x, x_next)
+            dcost = jnp.where(bad_new, 0.0, dcost)
+            u = jnp.where(bad_new, jnp.zeros_like(u), u)
+            command = jnp.where(bad_new, jnp.zeros_like(command), command)
+            state_new = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(bad_new, a, b), state, state_new
+            )
+            actuator_new = jnp.where(bad_new, actuator, u)
+            return (state_new, x_next, bad_new, actuator_new), (
+                x_next, u, dcost, info, bad_new, command,
+            )
+
+        return jax.lax.scan(body, carry, times)
+
+    return run
+
+
+def initial_carry(controller: Controller, state0, x0):
+    """The carry of :func:`closed_loop_steps` at the start of a run (the actuator at
+    the controller's initial control)."""
+    return (state0, x0, jnp.asarray(False), jnp.asarray(controller.last_control(state0)))
+
+
+def closed_loop(
+    controller: Controller,
+    plant: System,
+    cost: Cost,
+    plant_theta,
+    substeps: int,
+    rate_limits: np.ndarray | None = None,
+):
+    """The pure closed-loop map ``run(state0, x0, times) -> (xs, us, dcosts, infos, bads)``.
+
+    Jittable and vmappable over runs; see :func:`closed_loop_steps`.
+    """
+    steps = closed_loop_steps(controller, plant, cost, plant_theta, substeps, rate_limits)
+
+    def run(state0, x0, times):
+        _, (xs, us, dcosts, infos, bads, _) = steps(initial_carry(controller, state0, x0), times)
+        return xs, us, dcosts, infos, bads
+
+    return run
+
+
+def check_loop(plant: System, controller: Controller) -> None:
+    """Refuse a plant and a controller that do not fit together, before any work."""
+    if not isinstance(plant, System):
+        raise TypeError(f"plant must be an asap.System, got {type(plant).__name__}")
+    if plant.n_states != controller.system.n_states or plant.n_inputs != controller.system.n_inputs:
+        raise ValueError(
+            f"plant has {plant.n_states} states and {plant.n_inputs} inputs but the "
+            f"controller's model has {controller.system.n_states} and "
+            f"{controller.system.n_inputs}"
+        )
+
+
+def cycles_in(t_final: float, ts: float) -> int:
+    """The number of whole samples in ``t_final`` (at least one)."""
+    K = int(math.floor(t_final / ts + 1e-9))
+    if K < 1:
+        raise ValueError(f"t_final ({t_final}) must be at least one sample ts ({ts})")
+    return K
+
+
+def simulate(
+    plant: System,
+    controller: Controller,
+    x0,
+    t_final: float,
+    ts: float | None = None,
+    *,
+    substeps: int = 10,
+    cost: Cost | None = None,
+    theta=None,
+    engine: Literal["loop", "scan"] = "loop",
+    progress: bool = False,
+    meta: Mapping[str, Any] | None = None,
+    rate_limits=None,
+) -> SimulationResult:
+    """Run ``controller`` in closed loop on ``plant`` from ``x0`` for ``t_final`` seconds.
+
+    Main arguments
+    --------------
+    plant:
+        The true system (its ``params`` are the true parameters).
+    controller:
+        A :class:`~asap.SAC`, an :class:`~asap.AdaptiveSAC`, or any
+        :class:`~asap.controller.Controller`.
+    x0, t_final:
+        Initial state and duration (s).
+    theta:
+        The controller's initial model parameters (default its system's).
+    rate_limits:
+        ``None`` (default): the plant receives the commanded control. Otherwise the
+        largest rate of each input (units per second; a sequence in input order, or a
+        mapping by input name, ``inf`` for unlimited): a slow actuator whose output
+        moves toward the command by at most ``rate * ts`` per sample, starting from
+        the controller's initial control. ``control`` is then what the plant
+        received and ``info["commanded_control"]`` what was asked for; the controller
+        is told the actuator's position.
+    progress:
+        Show a progress bar (loop engine).
+
+    Other arguments
+    ---------------
+    ts:
+        Sampling period; defaults to (and must equal) ``controller.ts``.
+    substeps:
+        RK4 steps per sample for the plant.
+    cost:
+        Cost whose running part is integrated along the run (default the controller's).
+    engine:
+        ``"loop"`` calls the compiled cycle once per sample from Python and times each
+        call (what a real-time loop sees); ``"scan"`` compiles the whole run into one
+        program (fast; ``cycle_time`` is then the run's wall time divided by the cycles).
+    meta:
+        Extra entries for the result's ``meta``.
+    """
+    check_loop(plant, controller)
+    x0 = jnp.asarray(as_vector("x0", x0, plant.n_states))
+    t_final = as_positive("t_final", t_final)
+    if ts is not None and abs(as_positive("ts", ts) - controller.ts) > 1e-12 * controller.ts:
+        raise ValueError(f"ts ({ts}) must equal the controller's ts ({controller.ts})")
+    ts = controller.ts
+    if not isinstance(substeps, int | np.integer) or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    if engine not in ("loop", "scan"):
+        raise ValueError(f"engine must be 'loop' or 'scan', got {engine!r}")
+    rates = as_rate_limits(rate_limits, plant)
+    cost = controller.cost if cost is None else cost
+    K = cycles_in(t_final, ts)
+    times = jnp.arange(K) * ts
+    state0 = controller.init_state(theta)
+    plant_theta = jnp.asarray(plant.params)
+
+    if engine == "scan":
+        steps = closed_loop_steps(controller, plant, cost, plant_theta, substeps, rates)
+        carry0 = initial_carry(controller, state0, x0)
+        # compiled ahead of time, so that the timing excludes compilation without
+        # running the whole closed loop twice
+        run = jit(steps).lower(carry0, times).compile()
+        start = time.perf_counter()
+        _, (xs, us, dcosts, infos, bads, commands) = jax.block_until_ready(run(carry0, times))
+        per_cycle = (time.perf_counter() - start) / K
+        cycle_times = np.full(K, per_cycle)
+        timing = "amortised"
+    else:
+        xs, us, dcosts, infos, bads, cycle_times, commands = run_loop(
+            controller, plant, cost, plant_theta, substeps, state0, x0, times, progress, rates
+        )
+        timing = "per-cycle"
+
+    return build_result(
+        plant, cost, ts, x0, xs, us, dcosts, infos, bads, cycle_times,
+        substeps=substeps, engine=engine, timing=timing, meta=meta,
+        commands=None if rates is None else commands, rate_limits=rates,
+    )
+
+
+def run_loop(
+    controller, plant, cost, plant_theta, substeps, state0, x0, times, progress, rates=None
+):
+    """The per-sample Python loop of the ``"loop"`` engine, with timed controller calls.
+
+    Returns ``(xs, us, dcosts, infos, bads, cycle_times, commands)`` as
+    :func:`closed_loop_steps` does, plus the wall time of every cycle.
+    """
+    cycle = jit(controller.cycle)
+    step = jit(
+        lambda t, x, u: plant_step(plant, cost, plant_theta, t, x, u, controller.ts, substeps)
+    )
+    limit = None if rates is None else jnp.asarray(rates * controller.ts)
+    tell = jit(controller.with_applied_control)
+    state, x = state0, x0
+    actuator = jnp.asarray(controller.last_control(state0))
+    jax.block_until_ready(cycle(state, times[0], x))  # compile outside the timing
+    xs, us, dcosts, infos, bads, cycle_times, commands = [], [], [], [], [], [], []
+    iterator = range(times.shape[0])
+    if progress:
+        iterator = tqdm(iterator, desc="simulate", unit="cycle", leave=False)
+    bad = False
+    for k in iterator:
+        t = times[k]
+        if bad:
+            xs.append(x)
+            us.append(jnp.zeros(plant.n_inputs))
+            commands.append(jnp.zeros(plant.n_inputs))
+            dcosts.append(jnp.zeros(()))
+            infos.append(infos[-1])
+            bads.append(True)
+            cycle_times.append(0.0)
+            continue
+        start = time.perf_counter()
+        state_new, command, info = jax.block_until_ready(cycle(state, t, x))
+        cycle_times.append(time.perf_counter() - start)
+        if limit is None:
+            u = command
+        else:
+            u = apply_rate_limits(actuator, command, limit)
+            state_new = tell(state_new, u)
+        x_next, dcost = step(t, x, u)
+        if not (bool(jnp.all(jnp.isfinite(x_next))) and bool(jnp.all(jnp.isfinite(u)))):
+            bad = True
+            x_next, u, dcost = x, jnp.zeros_like(u), jnp.zeros(())
+            command = jnp.zeros_like(command)
+        else:
+            state = state_new
+            actuator = u
+        xs.append(x_next)
+        us.append(u)
+        commands.append(command)
+        dcosts.append(dcost)
+        infos.append(info)
+        bads.append(bad)
+        x = x_next
+    infos_stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *infos)
+    return (
+        jnp.stack(xs),
+        jnp.stack(us),
+        jnp.stack(dcosts),
+        infos_stacked,
+        np.asarray(bads),
+        np.asarray(cycle_times),
+        jnp.stack(commands),
+    )

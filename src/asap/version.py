@@ -1,0 +1,3 @@
+"""The version of asap."""
+
+__version__ = "0.1.0"
