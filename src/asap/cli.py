@@ -4,44 +4,40 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from collections.abc import Sequence
 
+from asap.benchmark import format_report, run_bench
+from asap.compilation import DEFAULT_CACHE_DIR, backend_started, configure_cpu
+from asap.identification import identify_fish
+from asap.studies.registry import STUDIES, get_study
+from asap.sweep import run_sweep, summary_text
+from asap.version import __version__
+
 
 def _reproduce(args: argparse.Namespace) -> int:
-    if args.study == "cart-pendulum":
-        from asap.studies.cart_pendulum import markdown_summary, run_cart_pendulum_study
-
-        summary = run_cart_pendulum_study(args.out, progress=not args.no_progress)
-        print(markdown_summary(summary))
-        print(f"results written to {args.out}")
-        return 0
-    if args.study == "fish":
-        if args.rate_limits is not None:
-            raise ValueError("--rate-limits applies to the glider study only")
-        from asap.studies.fish import run_fish_study
-
-        summary = run_fish_study(
-            args.out, quick=args.quick, seeds=args.seeds, orders=tuple(args.orders),
-            progress=not args.no_progress,
-        )
-        print(summary["markdown"])
-        print(f"results written to {args.out}")
-        return 0
-    from asap.studies.glider import run_glider_study
-
-    summary = run_glider_study(
-        args.out, quick=args.quick, seeds=args.seeds, orders=tuple(args.orders),
-        progress=not args.no_progress, rate_limits=args.rate_limits,
-    )
+    study = get_study(args.study)
+    given = {
+        "quick": args.quick or None,
+        "seeds": args.seeds,
+        "orders": None if args.orders is None else tuple(args.orders),
+        "rate_limits": args.rate_limits,
+    }
+    refused = [name for name, value in given.items() if value is not None
+               and name not in study.options]
+    if refused:
+        flags = ", ".join("--" + name.replace("_", "-") for name in refused)
+        takes = ", ".join("--" + name.replace("_", "-") for name in study.options) or "none"
+        raise ValueError(f"{flags} does not apply to the {study.name} study (it takes: {takes})")
+    options = {name: value for name, value in given.items() if value is not None}
+    summary = study.run(args.out, progress=not args.no_progress, **options)
     print(summary["markdown"])
     print(f"results written to {args.out}")
     return 0
 
 
 def _identify(args: argparse.Namespace) -> int:
-    from asap.identification import identify_fish
-
     report = identify_fish(
         args.data, validate_dir=args.validate, out_dir=args.out, progress=not args.no_progress
     )
@@ -51,11 +47,6 @@ def _identify(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    import shlex
-
-    from asap.studies.common import DEFAULT_CACHE_DIR
-    from asap.sweep import run_sweep, summary_text
-
     cache_dir = None if args.no_cache else (args.cache_dir or DEFAULT_CACHE_DIR)
     try:
         summary = run_sweep(
@@ -73,10 +64,6 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    import shlex
-
-    from asap.compilation import backend_started, configure_cpu
-
     if args.threads < 0:
         raise ValueError(f"--threads must be 0 (XLA's default) or positive, got {args.threads}")
     if args.threads and backend_started():
@@ -86,8 +73,6 @@ def _bench(args: argparse.Namespace) -> int:
     elif args.threads:
         # a real-time process: before anything starts JAX's CPU backend
         configure_cpu(args.threads)
-    from asap.benchmark import format_report, run_bench
-
     command = ["asap", "bench", "--systems", *args.systems, "--orders", *map(str, args.orders),
                "--threads", str(args.threads)]
     for flag, on in (("--quick", args.quick), ("--studies", args.studies)):
@@ -108,19 +93,28 @@ def _bench(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="asap", description="Adaptive single-action control: studies and tools."
+        prog="asap", description="Adaptive single-action control: studies and tools.",
+        epilog="Exit status: 0 done, 1 some runs failed, 2 usage or input error, "
+        "130 interrupted.",
     )
+    parser.add_argument("--version", action="version", version=f"asap {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    rep = sub.add_parser("reproduce", help="run one of the studies and write its results")
-    rep.add_argument("study", choices=["cart-pendulum", "glider", "fish"])
+    rep = sub.add_parser(
+        "reproduce", help="run one of the studies and write its results",
+        description="Run a study and write its metrics, summary, figures and runs into OUT. "
+        "The studies: " + "; ".join(f"{s.name}: {s.summary}" for s in STUDIES.values())
+        + ".",
+    )
+    rep.add_argument("study", choices=sorted(STUDIES))
     rep.add_argument("--out", required=True, help="output folder")
     rep.add_argument("--quick", action="store_true", help="a short version (for CI)")
     rep.add_argument(
         "--seeds", type=int, default=None, help="mixed-sign seeds per zeta (default 10, quick 1)"
     )
     rep.add_argument(
-        "--orders", type=int, nargs="+", default=[2], choices=[1, 2], help="SAC orders"
+        "--orders", type=int, nargs="+", default=None, choices=[1, 2],
+        help="SAC orders (default: 2, the paper's controller; the cart-pendulum runs both)",
     )
     rep.add_argument(
         "--rate-limits", type=float, nargs="+", default=None, metavar="RATE",
@@ -129,7 +123,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)
 
-    ident = sub.add_parser("identify", help="identify a model from measured runs")
+    ident = sub.add_parser(
+        "identify", help="identify a model from measured runs",
+        description="Fit the robotic fish's averaged model to measured swimming runs "
+        "(filtered least squares, then output error), validate it, and run the online RLS "
+        "over the runs; writes the fit, its scores and figures into OUT.",
+    )
     ident.add_argument("model", choices=["fish"])
     ident.add_argument("--data", required=True, help="folder of runs to fit")
     ident.add_argument("--validate", default=None, help="folder of runs to validate on")

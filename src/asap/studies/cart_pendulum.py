@@ -1,6 +1,6 @@
 """The cart-pendulum swing-up of the SAC literature, both orders: ``asap reproduce cart-pendulum``.
 
-Settings (Ansari & Murphey 2016, and the issue): T = 1.2 s, ts = 1/60 s, |u| <= 10 m/s^2,
+Settings of the SAC literature (Ansari & Murphey 2016): T = 1.2 s, ts = 1/60 s, |u| <= 10 m/s^2,
 Q = diag(200, 0, 100, 50), P = 0, R = 0.3, from hanging at rest, 10 s. Reported per
 order: the tracking cost ``1/2 int (x - x_d)^T Q (x - x_d) dt`` over the run and the
 time from which the pendulum stays within 0.1 rad of upright.
@@ -17,6 +17,7 @@ from asap._io import write_json, write_text
 from asap.controller import SAC
 from asap.cost import QuadraticTrackingCost, wrap_angle
 from asap.models import cart_pendulum
+from asap.plotting import pyplot, save_figure
 from asap.simulation import SimulationResult, simulate
 
 HORIZON = 1.2
@@ -26,7 +27,8 @@ R = 0.3
 DURATION = 10.0
 UPRIGHT_TOLERANCE = 0.1  # rad
 START = np.array([np.pi, 0.0, 0.0, 0.0])
-# the C++ first-order library of the SAC authors on exactly these settings (anchors.md)
+# saclib, the SAC authors' first-order C++ library, run on exactly these settings on a
+# 2-core machine like this project's (its own plant integrated with dopri5 at 1e-10)
 SACLIB = {"tracking_cost": 3.81e3, "upright_from_s": 7.85}
 
 
@@ -102,6 +104,7 @@ def run_cart_pendulum_study(
 
 
 def markdown_summary(summary: dict) -> str:
+    """The study's ``summary.md``: each order against saclib."""
     lines = [
         "# Cart-pendulum swing-up",
         "",
@@ -127,13 +130,8 @@ def markdown_summary(summary: dict) -> str:
 
 
 def plot_swing_up(results: dict[int, SimulationResult], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from asap.plotting import save_figure
-
+    """The angle from upright, the cart's position and its acceleration of each run."""
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for order, result in results.items():
         angle = np.asarray(wrap_angle(result.state[:, 0]))

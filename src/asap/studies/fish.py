@@ -7,7 +7,7 @@ SAC (T = 10 s, ts = 0.2 s, ``Q_J = diag(1e4, 1e4, 0, 0, 0, 0)``, ``P_J = diag(1e
 estimates the eleven lumped parameters of the linear parameterisation (36)-(38) online,
 one discrete RLS (15)-(17) per velocity equation with ``P(0) = 1e8 I``; the comparison
 is with the non-adaptive controller that keeps its wrong parameters and with the oracle
-(see :mod:`asap.studies.common`). The true parameters ``theta*`` are the ones identified
+(see :mod:`asap.studies.runner`). The true parameters ``theta*`` are the ones identified
 from the real robot's runs (:data:`asap.models.robotic_fish.FISH_LUMPED_PARAMS`).
 
 **Model and plant.** SAC plans with :func:`~asap.models.robotic_fish.robotic_fish`, the
@@ -40,19 +40,20 @@ import numpy as np
 from asap.cost import QuadraticTrackingCost
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.simulation import SimulationResult
-from asap.studies.common import (
-    DEFAULT_CACHE_DIR,
+from asap.compilation import DEFAULT_CACHE_DIR
+from asap.plotting import pyplot, save_figure
+from asap.studies.cases import zeta_label
+from asap.studies.figures import focus
+from asap.studies.report import find_run, fmt, rmse_table, select
+from asap.studies.runner import run_study
+from asap.studies.settings import (
+    ControllerSettings,
+    EstimatorSettings,
+    PlantSettings,
     StudyConfig,
-    StudySpec,
-    find_run,
-    fmt,
-    focus,
-    rmse_table,
-    run_study,
-    select,
     study_config,
-    zeta_label,
 )
+from asap.studies.spec import StudySpec
 from asap.system import System
 
 # the module, not the factory function that asap.models re-exports under its name
@@ -231,8 +232,11 @@ def fish_plant(params=None, omega_a: float = OMEGA_A, *,
 def fish_estimator(config: StudyConfig) -> OnlineEstimator:
     """One discrete RLS (15)-(17) per velocity equation (36)-(38), ``P(0) = p0 I``."""
     lp = LinearParameterisation(fish_model(), rows=("v1", "v2", "omega"))
-    rls = DiscreteRLS(lp.n_unknown, p0=config.p0)
-    return OnlineEstimator(lp, rls, ts=config.ts, pole=config.filter_pole, hold=config.filter_hold)
+    rls = DiscreteRLS(lp.n_unknown, p0=config.estimator.p0)
+    return OnlineEstimator(
+        lp, rls, ts=config.controller.ts, pole=config.estimator.filter_pole,
+        hold=config.estimator.filter_hold,
+    )
 
 
 # ---------------------------------------------------------------------- configuration
@@ -247,7 +251,7 @@ def fish_config(
 ) -> StudyConfig:
     """The study's configuration (``quick``: 60 s runs, one mixed pattern per zeta).
 
-    ``overrides``: any other :class:`~asap.studies.common.StudyConfig` field.
+    ``overrides``: any other :mod:`asap.studies.settings` field, by name.
     """
     return study_config(
         "fish",
@@ -261,14 +265,12 @@ def fish_config(
         zetas=zetas,
         orders=orders,
         overrides=overrides,
-        horizon=HORIZON,
-        ts=TS,
-        Q_diag=Q_DIAG,
-        P_diag=P_DIAG,
-        R_diag=R_DIAG,
-        nominal=NOMINAL,
-        x0=X0,
-        p0=P0,
+        controller=ControllerSettings(
+            horizon=HORIZON, ts=TS, Q_diag=Q_DIAG, P_diag=P_DIAG, R_diag=R_DIAG,
+            nominal=NOMINAL,
+        ),
+        estimator=EstimatorSettings(p0=P0),
+        plant=PlantSettings(x0=X0),
     )
 
 
@@ -399,7 +401,7 @@ def expectation(facts: list[dict], controller: str, rows: list[dict]) -> tuple[s
 def discussion(rows: list[dict], config: StudyConfig) -> str:
     """What the measurements say about the paper's Fig. 5 and 6."""
     lines = []
-    for order in config.orders:
+    for order in config.cases.orders:
         c = f"sac{order}"
         oracle = find_run(rows, c, "oracle")
         if oracle is None:
@@ -408,13 +410,13 @@ def discussion(rows: list[dict], config: StudyConfig) -> str:
         lines.append(
             f"**{c}.** The oracle tracks the circle with {fmt(o)} m RMSE "
             f"({fmt(oracle['rmse_position_after_settle_m'])} m after "
-            f"{config.settle_time:g} s), at {fmt(oracle['speed_mean_m_s'])} m/s on average "
+            f"{config.cases.settle_time:g} s), at {fmt(oracle['speed_mean_m_s'])} m/s on average "
             f"(the reference's {SPEED:.4f}), amplitude {fmt(oracle['amplitude_mean_deg'], 2)} "
             f"deg and |bias| {fmt(oracle['bias_abs_mean_deg'], 2)} deg on average."
         )
         _, verdicts = expectation(rmse_table(rows, config, c)[1], c, rows)
         claims = []
-        for zeta in config.zetas:
+        for zeta in config.cases.zetas:
             v = verdicts.get(zeta_label(zeta))
             if v is None or not math.isclose(abs(zeta), 0.9):
                 continue
@@ -439,7 +441,7 @@ def discussion(rows: list[dict], config: StudyConfig) -> str:
                 continue
             by_zeta = ", ".join(
                 f"{zeta_label(z)}: {sum(1 for r in lost if math.isclose(r['zeta'], z))}"
-                for z in config.zetas
+                for z in config.cases.zetas
             )
             fast = sum(1 for r in lost if r["speed_max_m_s"] > 3.0 * SPEED)
             lines.append(
@@ -447,7 +449,7 @@ def discussion(rows: list[dict], config: StudyConfig) -> str:
                 f"(RMSE over the second lap above {TRACKING_BOUND:g} m; per zeta {by_zeta}); "
                 f"{fast} of those swim faster than 3 x the reference's speed at some point."
             )
-        for zeta in config.zetas:
+        for zeta in config.cases.zetas:
             a = find_run(rows, c, "adaptive", zeta, pattern="uniform")
             if a is None or not a["lost_circle"]:
                 continue
@@ -503,11 +505,9 @@ def figure_tail(spec: StudySpec, config: StudyConfig, records, controller: str,
                 out: Path) -> list[str]:
     """The tail's amplitude and bias (deg) and the speed over time: oracle, and adaptive
     and non-adaptive at +-90 % (uniform)."""
-    from asap.plotting import pyplot, save_figure
-
     plt = pyplot()
     picks = [("oracle", records.get((controller, "oracle", 0.0, None)))]
-    for zeta in focus(spec, config) or list(config.zetas)[:2]:
+    for zeta in focus(spec, config) or list(config.cases.zetas)[:2]:
         for variant in ("adaptive", "non-adaptive"):
             picks.append((f"{variant} {zeta_label(zeta)}",
                           records.get((controller, variant, round(zeta, 6), None))))
@@ -581,7 +581,7 @@ def run_fish_study(
     cache_dir:
         Folder of JAX's persistent compilation cache; ``None`` compiles afresh.
     **overrides:
-        Any other :class:`~asap.studies.common.StudyConfig` field (e.g. ``R_diag``).
+        Any other :mod:`asap.studies.settings` field, by name (e.g. ``R_diag``).
 
     Returns
     -------

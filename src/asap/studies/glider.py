@@ -25,17 +25,18 @@ import numpy as np
 
 from asap.cost import QuadraticTrackingCost
 from asap.models.glider import M0_BOUND, RP1_BOUND, glider
-from asap.studies.common import (
-    DEFAULT_CACHE_DIR,
+from asap.compilation import DEFAULT_CACHE_DIR
+from asap.studies.cases import zeta_label
+from asap.studies.report import find_run, fmt, select
+from asap.studies.runner import run_study
+from asap.studies.settings import (
+    ControllerSettings,
+    EstimatorSettings,
+    PlantSettings,
     StudyConfig,
-    StudySpec,
-    find_run,
-    fmt,
-    run_study,
-    select,
     study_config,
-    zeta_label,
 )
+from asap.studies.spec import StudySpec
 
 HORIZON = 3.0
 TS = 0.1
@@ -128,15 +129,15 @@ def glider_config(
         zetas=zetas,
         orders=orders,
         overrides=overrides,
-        horizon=HORIZON,
-        ts=TS,
-        Q_diag=Q_DIAG,
-        P_diag=P_DIAG,
-        R_diag=R_DIAG,
-        nominal=NOMINAL,
-        x0=X0,
-        p0=P0,
-        rate_limits=None if rate_limits is None else tuple(float(r) for r in rate_limits),
+        controller=ControllerSettings(
+            horizon=HORIZON, ts=TS, Q_diag=Q_DIAG, P_diag=P_DIAG, R_diag=R_DIAG,
+            nominal=NOMINAL,
+        ),
+        estimator=EstimatorSettings(p0=P0),
+        plant=PlantSettings(
+            x0=X0,
+            rate_limits=None if rate_limits is None else tuple(float(r) for r in rate_limits),
+        ),
     )
 
 
@@ -163,7 +164,7 @@ def glider_spec() -> StudySpec:
 def discussion(rows: list[dict], config: StudyConfig) -> str:
     """What the measurements say about the paper's claims (Fig. 3, Fig. 4)."""
     lines = []
-    for order in config.orders:
+    for order in config.cases.orders:
         c = f"sac{order}"
         oracle = find_run(rows, c, "oracle")
         if oracle is None:
@@ -174,7 +175,7 @@ def discussion(rows: list[dict], config: StudyConfig) -> str:
             f"**{c}.** The oracle tracks with {fmt(o)} m RMSE"
             + (f" ({fmt(late)} m after 100 s)." if late is not None else ".")
         )
-        for zeta in config.zetas:
+        for zeta in config.cases.zetas:
             if not math.isclose(abs(zeta), 0.5):
                 continue
             a = find_run(rows, c, "adaptive", zeta, pattern="uniform")
@@ -228,7 +229,7 @@ def actuator_paragraph(oracle: dict, config: StudyConfig) -> str:
         f"{100 * oracle['m0_time_at_bounds']:.0f} % of the time at a bound; its rp1 "
         f"reverses {oracle['rp1_reversals_per_100s']:.0f} times per 100 s"
     )
-    if config.rate_limits is None:
+    if config.plant.rate_limits is None:
         return (
             f"Actuators: these runs assume instant actuators, and SAC uses them: {stats}. "
             "SAC's single actions are short bursts on top of the held control. Whether the "
@@ -237,8 +238,8 @@ def actuator_paragraph(oracle: dict, config: StudyConfig) -> str:
             "5 mm/s for the mass, 20 g/s for the pump)."
         )
     return (
-        f"Actuators: rate-limited ({config.rate_limits[0]:g} m/s for rp1, "
-        f"{config.rate_limits[1]:g} kg/s for m0); {stats} (applied control). The oracle's "
+        f"Actuators: rate-limited ({config.plant.rate_limits[0]:g} m/s for rp1, "
+        f"{config.plant.rate_limits[1]:g} kg/s for m0); {stats} (applied control). The oracle's "
         f"RMSE is {fmt(oracle['rmse_position_m'])} m here: SAC predicts with actuators "
         "that follow its commands and plans bursts that a slow actuator cannot deliver, so "
         "its tracking does not survive slow actuators, adaptive or not. A rate-aware SAC "
@@ -316,7 +317,7 @@ def run_glider_study(
         Folder of JAX's persistent compilation cache (a second run then compiles in
         seconds); ``None`` compiles afresh. Ignored when a cache is already configured.
     **overrides:
-        Any other :class:`~asap.studies.common.StudyConfig` field (e.g. ``R_diag``).
+        Any other :mod:`asap.studies.settings` field, by name (e.g. ``R_diag``).
 
     Returns
     -------

@@ -1,0 +1,117 @@
+"""The figures of merit of one closed-loop run (a row of ``metrics.json``)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from asap.simulation import SimulationResult
+from asap.studies.cases import Case
+from asap.studies.settings import StudyConfig
+from asap.studies.spec import StudySpec
+
+
+def input_switching(
+    u: np.ndarray, ts: float, lower: np.ndarray, upper: np.ndarray, names: Sequence[str],
+    *, tolerance: float = 1e-3, bound_tolerance: float = 0.01,
+) -> dict[str, float]:
+    """How often and how far each input moves, from the applied controls ``(K, m)``.
+
+    Per input ``name``: ``name_reversals`` (direction changes of the input: sign
+    changes between successive increments larger than ``tolerance`` times its range),
+    ``name_reversals_per_100s``, ``name_sign_changes`` (crossings of zero, e.g. a
+    buoyancy switching between heavy and light), ``name_total_variation`` (the sum of
+    ``|u_{k+1} - u_k|``, the distance the actuator travels), its rate per 100 s,
+    ``name_time_at_bounds`` (fraction of samples within ``bound_tolerance`` of the
+    range from a bound) and ``name_max_rate`` (largest ``|du|/ts``, units/s).
+    """
+    u = np.asarray(u, dtype=np.float64)
+    span_s = u.shape[0] * ts
+    out: dict[str, float] = {}
+    for j, name in enumerate(names):
+        lo, hi = float(lower[j]), float(upper[j])
+        rng = hi - lo if np.isfinite(hi - lo) else max(1.0, float(np.ptp(u[:, j])))
+        du = np.diff(u[:, j])
+        moves = du[np.abs(du) > tolerance * rng]
+        reversals = int(np.sum(np.sign(moves[1:]) != np.sign(moves[:-1])))
+        signs = np.sign(u[:, j][np.abs(u[:, j]) > tolerance * rng])
+        sign_changes = int(np.sum(signs[1:] != signs[:-1]))
+        tv = float(np.sum(np.abs(du)))
+        near = (u[:, j] >= hi - bound_tolerance * rng) | (u[:, j] <= lo + bound_tolerance * rng)
+        out[f"{name}_reversals"] = reversals
+        out[f"{name}_reversals_per_100s"] = reversals * 100.0 / span_s
+        out[f"{name}_sign_changes"] = sign_changes
+        out[f"{name}_total_variation"] = tv
+        out[f"{name}_total_variation_per_100s"] = tv * 100.0 / span_s
+        out[f"{name}_time_at_bounds"] = float(np.mean(near))
+        out[f"{name}_max_rate"] = float(np.max(np.abs(du)) / ts) if du.size else 0.0
+    return out
+
+
+def position_error(result: SimulationResult, position: tuple[int, int]) -> np.ndarray:
+    """Distance from the reference position at every sample, ``(K + 1,)``."""
+    idx = list(position)
+    e = result.state[:, idx] - result.reference[:, idx]
+    return np.sqrt(np.sum(e**2, axis=1))
+
+
+def run_metrics(
+    spec: StudySpec, config: StudyConfig, case: Case, result: SimulationResult, order: int
+) -> dict[str, Any]:
+    """The metrics of one run (one row of ``metrics.json``)."""
+    err = position_error(result, spec.position)
+    after = result.time >= config.cases.settle_time
+    theta_star = spec.theta_star
+    theta_final = np.asarray(result.info["theta"][-1])
+    rel = (theta_final - theta_star) / np.abs(theta_star)
+    diverged = bool(result.diverged or np.max(err) > config.cases.divergence_bound)
+    late = result.time > 100.0
+    row: dict[str, Any] = {
+        "system": spec.name,
+        "controller": f"sac{order}",
+        "variant": case.variant,
+        "zeta": case.zeta,
+        "seed": case.seed,
+        "pattern": case.pattern,
+        "rmse_position_m": float(np.sqrt(np.mean(err**2))),
+        "rmse_position_after_100s_m": (
+            float(np.sqrt(np.mean(err[late] ** 2))) if np.any(late) else None
+        ),
+        "rmse_position_after_settle_m": (
+            float(np.sqrt(np.mean(err[after] ** 2))) if np.any(after) else None
+        ),
+        "settle_time_s": config.cases.settle_time,
+        "max_position_error_m": float(np.max(err)),
+        "final_position_error_m": float(err[-1]),
+        "final_param_rel_error": float(np.sqrt(np.mean(rel**2))),
+        "final_param_max_rel_error": float(np.max(np.abs(rel))),
+        "final_param_norm_rel_error": float(
+            np.linalg.norm(theta_final - theta_star) / np.linalg.norm(theta_star)
+        ),
+        "initial_param_rel_error": float(
+            np.sqrt(np.mean(((case.theta0 - theta_star) / np.abs(theta_star)) ** 2))
+        ),
+        "diverged": diverged,
+        "stopped_non_finite": bool(result.diverged),
+        "cycle_ms_median": float(np.median(result.cycle_time) * 1e3),
+        "tracking_cost": float(result.total_cost),
+        "actions_accepted_fraction": float(np.mean(result.info["accepted"])),
+        "regularised_fraction": float(np.mean(result.info["regularised"])),
+        "duration_s": float(result.time[-1]),
+        "rate_limited": config.plant.rate_limits is not None,
+    }
+    row.update(
+        input_switching(
+            result.control, config.controller.ts, spec.plant.lower, spec.plant.upper,
+            spec.plant.input_names,
+        )
+    )
+    row.update({
+        f"final_rel_error_{name}": float(e)
+        for name, e in zip(spec.plant.param_names, rel, strict=True)
+    })
+    if spec.extra_metrics is not None:
+        row.update(spec.extra_metrics(result))
+    return row
