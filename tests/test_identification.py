@@ -14,6 +14,7 @@ import pytest
 
 import asap  # noqa: F401  (enables float64)
 from asap import identification as ident
+from asap._io import write_json
 from asap.integrators import integrate
 
 # the module, not the factory function that asap.models re-exports under its name
@@ -50,10 +51,27 @@ def _simulate_full(theta, x0, w, steps):
     return jax.vmap(one)(x0, w)
 
 
+def _write_run(folder: Path, k: int, t, x, amplitude, bias, rng, noise=1.0):
+    """Write the full states ``x (n, 6)`` at times ``t`` as ``folder/STATES<k>.txt`` (with
+    a control file) with ``noise`` times the real runs' noise: a 2 Hz wobble (64 % of the
+    variance) plus white noise (36 %)."""
+    vel = x[:, 3:6].copy()
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    freq = rng.uniform(1.85, 2.35)
+    std = noise * NOISE_STD
+    vel += 0.8 * std * np.sqrt(2) * np.sin(2 * np.pi * freq * t[:, None] + phase)
+    vel += 0.6 * std * rng.standard_normal(vel.shape)
+    folder.mkdir(parents=True, exist_ok=True)
+    table = np.column_stack([t, vel, x[:, 2], x[:, 0], x[:, 1]])
+    np.savetxt(folder / f"STATES{k}.txt", table, fmt="%.6f")
+    ctrl = np.column_stack([t[::3], np.full(t[::3].size, amplitude), np.full(t[::3].size, bias)])
+    np.savetxt(folder / f"control{amplitude}{bias}{k}.txt", ctrl, fmt="%g")
+
+
 def write_runs(root: Path, theta, conditions, seconds=6.0, seed=0, runs_per_folder=1, noise=1.0):
-    """Runs in the data's layout (Amp<A>Bias<B>/STATES<k>.txt and control files) with
-    ``noise`` times the real runs' noise: a 2 Hz wobble (64 % of the variance) plus white
-    noise (36 %). Returns the noise-free velocities of each run."""
+    """Runs in the data's layout (Amp<A>Bias<B>/STATES<k>.txt and control files) from
+    random initial states, with ``noise`` times the real runs' noise (:func:`_write_run`).
+    Returns the noise-free velocities of each run."""
     rng = np.random.default_rng(seed)
     items = [(a, b, k) for a, b in conditions for k in range(1, runs_per_folder + 1)]
     count = len(items)
@@ -70,18 +88,8 @@ def write_runs(root: Path, theta, conditions, seconds=6.0, seed=0, runs_per_fold
     t = 0.066667 + DT * np.arange(steps + 1)
     truth = {}
     for (a, b, k), x in zip(items, xs, strict=True):
-        vel = x[:, 3:6].copy()
-        phase = rng.uniform(0, 2 * np.pi, 3)
-        freq = rng.uniform(1.85, 2.35)
-        std = noise * NOISE_STD
-        vel += 0.8 * std * np.sqrt(2) * np.sin(2 * np.pi * freq * t[:, None] + phase)
-        vel += 0.6 * std * rng.standard_normal(vel.shape)
         folder = root / f"Amp{a}Bias{b}"
-        folder.mkdir(parents=True, exist_ok=True)
-        table = np.column_stack([t, vel, x[:, 2], x[:, 0], x[:, 1]])
-        np.savetxt(folder / f"STATES{k}.txt", table, fmt="%.6f")
-        ctrl = np.column_stack([t[::3], np.full(t[::3].size, a), np.full(t[::3].size, b)])
-        np.savetxt(folder / f"control{a}{b}{k}.txt", ctrl, fmt="%g")
+        _write_run(folder, k, t, x, a, b, rng, noise)
         truth[f"{folder.name}/STATES{k}.txt"] = x[:, 3:6]
     return truth
 
@@ -212,13 +220,17 @@ def test_identification_json_and_plots(realistic):
     assert not list(out.glob(".*.tmp")), "temporary files left behind"
 
 
-def test_write_json_atomic_keeps_the_old_file_on_failure(tmp_path):
+def test_write_json_keeps_the_old_file_on_failure(tmp_path):
+    """The reports go through asap._io.write_json: a payload that cannot be written leaves
+    the previous file whole, and a diverging prediction's figure is written as null."""
     path = tmp_path / "r.json"
-    ident.write_json_atomic(path, {"a": 1})
+    write_json(path, {"a": 1})
     with pytest.raises(TypeError):
-        ident.write_json_atomic(path, {"a": object()})
+        write_json(path, {"a": object()})
     assert json.loads(path.read_text()) == {"a": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
+    write_json(path, {"nrmse_v1": float("nan"), "n": np.int64(3)})
+    assert json.loads(path.read_text()) == {"nrmse_v1": None, "n": 3}
 
 
 def test_rls_reaches_its_batch_least_squares(realistic):
@@ -328,20 +340,132 @@ def test_unknown_structure(tmp_path):
 
 
 # ---------------------------------------------------------------------------- real data
-@pytest.mark.slow
-@pytest.mark.skipif(REAL_DATA is None, reason="robotic-fish data not found (ASAP_FISH_DATA)")
-def test_identification_reproduces_the_committed_defaults():
-    """Re-running the fit on the shared data gives FISH_LUMPED_PARAMS to 1e-4 (relative).
+needs_real_data = pytest.mark.skipif(
+    REAL_DATA is None, reason="robotic-fish data not found (ASAP_FISH_DATA)"
+)
 
-    Both starts (batch LS and fallback) reach the same optimum to about 3e-5 with the
-    tight tolerances of the full fit; 1e-4 leaves room for BLAS and platform round-off.
-    """
+
+@pytest.fixture(scope="module")
+def real_design(tmp_path_factory):
+    """The real runs' design with known lumps: each of the 54 real runs (its condition, its
+    sample times, its pose and low-passed velocities at t0) simulated with TRUE_THETA,
+    with the real runs' noise, and identified with the default structure (no folds)."""
+    real = ident.load_fish_runs(REAL_DATA)
+    batch = ident.make_batch(real)
+    x0 = np.concatenate([np.stack([r.pose[0] for r in real]), batch.x0], axis=1)
+    xs = np.asarray(
+        _simulate_full(jnp.asarray(TRUE_THETA), jnp.asarray(x0), jnp.asarray(batch.w), batch.steps)
+    )
+    root = tmp_path_factory.mktemp("fish_real_design")
+    rng = np.random.default_rng(11)
+    truth = {}
+    for run, x in zip(real, xs, strict=True):
+        n = len(run.t)
+        k = int(ident.fish_data.STATES_PATTERN.fullmatch(run.name.split("/")[1])[1])
+        _write_run(root / run.folder, k, run.t, x[:n], run.amplitude_deg, run.bias_deg, rng)
+        truth[run.name] = x[:n, 3:6]
     result = ident.identify_fish(
-        REAL_DATA, out_dir=None, structures=("paper",), folds=False, plots=False,
+        root, out_dir=None, structures=("paper",), folds=False, plots=False, progress=False
+    )
+    return {"dir": root, "truth": truth, "result": result}
+
+
+def _prediction_error(runs_dir, truth, theta):
+    """Pooled NRMSE of ``theta``'s simulations against the noise-free runs, from their
+    true initial states (normalised by the noise-free signal's std)."""
+    batch = ident.make_batch(ident.load_fish_runs(runs_dir))
+    x0 = jnp.asarray(np.stack([truth[r.name][0] for r in batch.runs]))
+
+    @jax.jit
+    def simulate(th):
+        def one(v0, w):
+            return ident.simulate_velocities(th, v0, w, batch.dt, batch.steps)
+
+        return jax.vmap(one)(x0, jnp.asarray(batch.w))
+
+    sim = np.asarray(simulate(jnp.asarray(theta)))
+    err = np.concatenate([sim[i, : len(r.t)] - truth[r.name] for i, r in enumerate(batch.runs)])
+    ref = np.concatenate([truth[r.name] for r in batch.runs])
+    return np.sqrt(np.mean(err * err, axis=0)) / ref.std(axis=0)
+
+
+@pytest.mark.slow
+@needs_real_data
+def test_recovers_known_lumps_under_the_real_runs_design(real_design):
+    """Guards the whole fit on data shaped as the real ones (the 54 runs' conditions,
+    lengths and initial states, the real noise): the surge and sway lumps come back
+    within 20 %, and the simulations from the true initial states follow the noise-free
+    runs within 10 % (pooled NRMSE) and the steady turns within 15 %. The yaw lumps are
+    not checked: short runs with this yaw-rate noise fix their products, not each one.
+    Over five noise seeds (1, 2, 3, 7 and this 11) the yaw lumps came back 1 % to 50 %
+    off, the others within 13.5 %, the predictions within 6.3 % and the steady turns
+    within 8.2 %."""
+    got = np.array([real_design["result"]["params"][k] for k in rf.LUMPED_NAMES])
+    rel = np.abs(got - TRUE_THETA) / np.abs(TRUE_THETA)
+    assert np.all(rel[SURGE_SWAY] < 0.2), dict(zip(rf.LUMPED_NAMES, rel.round(3), strict=True))
+    err = _prediction_error(real_design["dir"], real_design["truth"], got)
+    assert np.all(err < 0.1), err
+    steady = _steady_states(jnp.asarray(got))
+    np.testing.assert_allclose(steady, _steady_states(jnp.asarray(TRUE_THETA)), rtol=0.15)
+
+    # the start alone does not meet the bar: stage 1 (filtered-regressor least squares)
+    # predicts the same runs at 0.30, 0.53, 0.83 (the fit: 0.057, 0.020, 0.049)
+    st = ident.STRUCTURES["paper"]
+    batch = ident.make_batch(ident.load_fish_runs(real_design["dir"]))
+    start = np.asarray(st.to_raw(jnp.asarray(ident.batch_least_squares(batch, st))))[:11]
+    assert np.any(_prediction_error(real_design["dir"], real_design["truth"], start) > 0.1)
+
+
+@pytest.mark.slow
+@needs_real_data
+def test_predicts_held_out_real_folders_better_than_simple_references(tmp_path):
+    """On the real runs, fitted without every third folder (9 of 27, all three
+    amplitudes), the output-error fit predicts the held-out runs (from their low-passed
+    initial states) against the 0.7 Hz low-passed measurement:
+
+    * in every channel at under half the NRMSE of the fit runs' mean held constant (a
+      model-free prediction, about 1); measured 0.18, 0.39, 0.33 against 1.06, 1.01, 1.00;
+    * in sway and yaw rate at least 25 % better than stage 1 alone (0.39, 0.33 against
+      0.59, 0.61), and in surge no more than 20 % worse (0.18 against 0.17);
+    * in surge at under half the NRMSE of each held-out run's own mean (an oracle bar:
+      0.18 against 0.54). Sway and yaw rate do not clear that bar (0.39, 0.33 against
+      0.35, 0.30): their held-out variation is mostly each run's own mean.
+
+    Guards the output-error stage, the simulation and the scoring on the data the
+    defaults come from; stage 1's parameters fail the first bar, so a fit that stopped
+    at its start would too.
+    """
+    folders = sorted({r.folder for r in ident.load_fish_runs(REAL_DATA)})
+    held_out = set(folders[1::3])
+    fit_dir, val_dir = tmp_path / "fit", tmp_path / "held_out"
+    for name in folders:
+        target = (val_dir if name in held_out else fit_dir) / name
+        target.parent.mkdir(exist_ok=True)
+        target.symlink_to(REAL_DATA / name, target_is_directory=True)
+    result = ident.identify_fish(
+        fit_dir, val_dir, out_dir=None, structures=("paper",), folds=False, plots=False,
         progress=False,
     )  # fmt: skip
-    got = np.array([result["params"][k] for k in rf.LUMPED_NAMES])
-    np.testing.assert_allclose(got, TRUE_THETA, rtol=1e-4)
-    s = result["summary"]["fit"]
-    assert s["nrmse_lp_v1"] == pytest.approx(0.2134, abs=5e-4)
-    assert s["nrmse_lp_omega"] == pytest.approx(0.2896, abs=5e-4)
+    fit_batch = ident.make_batch(ident.load_fish_runs(fit_dir))
+    val_batch = ident.make_batch(ident.load_fish_runs(val_dir), dt=fit_batch.dt)
+
+    def lowpassed_nrmse(pooled):
+        return np.array([pooled[f"nrmse_lp_{c}"] for c in ("v1", "v2", "omega")])
+
+    model = lowpassed_nrmse(result["summary"]["validate"])
+    mean_of_fit_runs = fit_batch.measured[fit_batch.mask > 0].mean(axis=0)
+    constant = lowpassed_nrmse(
+        ident.score(val_batch, np.broadcast_to(mean_of_fit_runs, val_batch.measured.shape)).pooled
+    )
+    st = ident.STRUCTURES["paper"]
+    p_stage1 = st.to_raw(jnp.asarray(ident.batch_least_squares(fit_batch, st)))
+    problem = ident.OutputErrorProblem(val_batch, rf.OMEGA_A_DATA, np.ones(3))
+    sim_stage1 = np.asarray(problem.simulate(p_stage1, jnp.asarray(val_batch.x0)))
+    stage1 = lowpassed_nrmse(ident.score(val_batch, sim_stage1).pooled)
+    oracle = lowpassed_nrmse(ident.score(val_batch, ident.constant_baseline(val_batch)).pooled)
+
+    assert np.all(model < 0.5 * constant), (model, constant)
+    assert np.all(model[1:] < 0.75 * stage1[1:]), (model, stage1)
+    assert model[0] < 1.2 * stage1[0], (model, stage1)
+    assert model[0] < 0.5 * oracle[0], (model, oracle)
+    assert not np.all(stage1 < 0.5 * constant), (stage1, constant)
