@@ -217,7 +217,8 @@ def test_identification_json_and_plots(realistic):
     assert len(data["structures"]["paper"]["fold_free_params"]) == len(CONDITIONS)
     for png in data["plots"]:
         assert (out / png).stat().st_size > 10_000
-    assert not list(out.glob(".*.tmp")), "temporary files left behind"
+    # write_atomic names its temporary files .<name>.<random><suffix>
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")], "temporary files left"
 
 
 def test_write_json_keeps_the_old_file_on_failure(tmp_path):
