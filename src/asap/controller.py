@@ -187,8 +187,8 @@ class SACSettings:
 class SAC(RealtimeMixin):
     """First- or second-order sequential action control of a :class:`~asap.System`.
 
-    Main arguments
-    --------------
+    Parameters
+    ----------
     system:
         The model the controller predicts with (its ``params`` are the controller's
         parameter values unless ``theta`` is given to :meth:`plan`).
@@ -209,8 +209,8 @@ class SAC(RealtimeMixin):
         The default control, where no action is committed: ``"zero"``, ``"last"``
         (the control applied over the previous sample) or a constant vector.
 
-    Other arguments
-    ---------------
+    Other Parameters
+    ----------------
     steps_per_sample:
         Prediction steps per sampling period (RK4 step ``dt = ts / steps_per_sample``).
     max_duration:

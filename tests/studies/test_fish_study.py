@@ -18,11 +18,10 @@ import pytest
 from study_outputs import assert_complete_outputs
 
 import asap
-from asap.adaptive import AdaptiveCycleInfo
 from asap.cli import build_parser, main
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.simulation import SimulationResult
-from asap.studies.common import StudySpec, VariantController, make_sac
+from asap.studies.controllers import make_sac
 from asap.studies.fish import (
     LAP,
     ORACLE_STARTS,
@@ -35,6 +34,7 @@ from asap.studies.fish import (
     fish_spec,
     run_fish_study,
 )
+from asap.studies.spec import StudySpec
 
 rf = importlib.import_module("asap.models.robotic_fish")
 
@@ -101,12 +101,14 @@ def test_quick_metrics_are_well_formed(quick_study):
     assert len(table) == len(rows) and REQUIRED_KEYS <= set(table[0])
 
     config = json.loads((out / "config.json").read_text())
-    assert config["study"] == "fish" and config["quick"] is True
-    assert config["horizon"] == 10.0 and config["ts"] == 0.2 and config["p0"] == 1e8
-    assert config["Q_diag"] == [1e4, 1e4, 0, 0, 0, 0]
-    assert config["P_diag"] == [1e3, 1e3, 0, 0, 0, 0]
+    controller = config["controller"]
+    assert config["study"] == "fish" and config["runner"]["quick"] is True
+    assert controller["horizon"] == 10.0 and controller["ts"] == 0.2
+    assert config["estimator"]["p0"] == 1e8
+    assert controller["Q_diag"] == [1e4, 1e4, 0, 0, 0, 0]
+    assert controller["P_diag"] == [1e3, 1e3, 0, 0, 0, 0]
     assert config["theta_star"] == rf.FISH_LUMPED_PARAMS
-    assert len(config["cases"]) == len(rows) and len(config["oracle_starts"]) == 7
+    assert len(config["runs"]) == len(rows) and len(config["oracle_starts"]) == 7
 
     starts = json.loads((out / "oracle_starts.json").read_text())
     assert [s["start"] for s in starts] == [name for name, _ in ORACLE_STARTS]
@@ -167,23 +169,16 @@ def test_fish_plant_feeds_the_fish_only_reachable_inputs():
 
 def test_fish_config_is_the_papers_and_long_enough():
     config = fish_config()
-    assert config.horizon == 10.0 and config.ts == 0.2 and config.p0 == 1e8
-    assert config.duration >= 2 * LAP and config.seeds == 10
-    assert set(config.zetas) == {0.5, -0.5, 0.9, -0.9}
-    assert config.x0[3] == pytest.approx(SPEED)
+    assert config.controller.horizon == 10.0 and config.controller.ts == 0.2
+    assert config.estimator.p0 == 1e8
+    assert config.cases.duration >= 2 * LAP and config.cases.seeds == 10
+    assert set(config.cases.zetas) == {0.5, -0.5, 0.9, -0.9}
+    assert config.plant.x0[3] == pytest.approx(SPEED)
     quick = fish_config(quick=True)
-    assert quick.duration < config.duration and quick.seeds == 1
+    assert quick.cases.duration < config.cases.duration and quick.cases.seeds == 1
     json.dumps(config.to_dict())
     with pytest.raises(ValueError, match="zetas"):
         fish_config(zetas=(-1.5,))
-
-
-@pytest.fixture(scope="module")
-def small_adaptive(coupled_system, coupled_cost):
-    sac = asap.SAC(coupled_system, coupled_cost, 0.5, 0.05, order=1, nominal="last")
-    lp = LinearParameterisation(coupled_system)
-    estimator = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e3), ts=0.05)
-    return coupled_system, asap.AdaptiveSAC(sac, estimator)
 
 
 def _halve_first(u):
@@ -191,11 +186,22 @@ def _halve_first(u):
     return jnp.stack([jnp.clip(u[..., 0], -0.5, 0.5), u[..., 1]], axis=-1)
 
 
+@pytest.fixture(scope="module")
+def small_adaptive(coupled_system, coupled_cost):
+    lp = LinearParameterisation(coupled_system)
+    estimator = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e3), ts=0.05)
+
+    def adaptive(input_map=None):
+        sac = asap.SAC(coupled_system, coupled_cost, 0.5, 0.05, order=1, nominal="last",
+                       input_map=input_map)
+        return asap.AdaptiveSAC(sac, estimator)
+
+    return coupled_system, adaptive(_halve_first), adaptive()
+
+
 def test_input_map_is_what_the_plant_gets_the_estimator_sees_and_sac_plans(small_adaptive):
-    system, adaptive = small_adaptive
+    system, mapped, plain = small_adaptive
     theta0 = np.array([3.0, 0.2])
-    mapped = VariantController(adaptive, input_map=_halve_first)
-    plain = VariantController(adaptive)
     x0 = jnp.array([0.4, -0.3, 0.6])
     s_map, s_plain = mapped.init_state(theta0), plain.init_state(theta0)
     st_m, u_m, info_m = jax.jit(mapped.cycle)(s_map, 0.0, x0)
@@ -205,12 +211,12 @@ def test_input_map_is_what_the_plant_gets_the_estimator_sees_and_sac_plans(small
     np.testing.assert_array_equal(u_m, _halve_first(u_p))
     assert not np.allclose(u_m, u_p), "the toy map should act in this test"
     # the estimator's next regressor and SAC's committed plan hold the mapped input
-    np.testing.assert_array_equal(st_m.inner.controller.last_control, u_m)
-    planned = st_m.inner.controller.planned
+    np.testing.assert_array_equal(st_m.controller.last_control, u_m)
+    planned = st_m.controller.planned
     np.testing.assert_array_equal(_halve_first(planned), planned)
-    # without a map nothing changes (the glider's loop)
-    assert type(info_p) is AdaptiveCycleInfo and not hasattr(info_p, "requested_control")
-    np.testing.assert_array_equal(st_p.inner.controller.last_control, u_p)
+    # without a map nothing changes (the glider's loop): the command is what is applied
+    np.testing.assert_array_equal(info_p.requested_control, u_p)
+    np.testing.assert_array_equal(st_p.controller.last_control, u_p)
 
     plant = system.with_params([2.2, 0.4])
     runs = asap.simulate_batch(plant, mapped, x0, 1.0, np.stack([theta0]),
@@ -231,16 +237,11 @@ def test_study_spec_checks_its_model_map_and_starts():
     with pytest.raises(ValueError, match="oracle_starts"):
         StudySpec(**kwargs, oracle_starts=(("short", (0.0, 0.0)),))
     with pytest.raises(TypeError, match="input_map"):
-        VariantController(_adaptive_stub(), input_map=3)
-
-
-def _adaptive_stub():
-    """Something that passes VariantController's type check without compiling."""
-    return object.__new__(asap.AdaptiveSAC)
+        asap.SAC(spec.model, spec.cost, 1.0, 0.2, input_map=3)
 
 
 def test_cli_offers_the_fish_study(tmp_path, capsys):
     args = build_parser().parse_args(["reproduce", "fish", "--out", str(tmp_path), "--quick"])
     assert args.study == "fish" and args.quick
     assert main(["reproduce", "fish", "--out", str(tmp_path), "--rate-limits", "1", "1"]) == 2
-    assert "glider study only" in capsys.readouterr().err
+    assert "--rate-limits does not apply to the fish study" in capsys.readouterr().err

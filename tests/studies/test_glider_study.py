@@ -16,14 +16,10 @@ from study_outputs import assert_complete_outputs
 
 import asap
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
-from asap.studies.common import (
-    StudyConfig,
-    VariantController,
-    input_switching,
-    make_cases,
-    sign_pattern,
-)
+from asap.studies.cases import make_cases, sign_pattern
 from asap.studies.glider import ZETAS, glider_config, run_glider_study
+from asap.studies.metrics import input_switching
+from asap.studies.settings import StudyConfig
 
 ORACLE_RMSE_BOUND = 0.1
 """m. The oracle tracks the quick run's 60 s with about 0.03 m RMSE; 0.1 m is a third of
@@ -94,10 +90,12 @@ def test_quick_metrics_are_well_formed(quick_study):
     assert float(table[0]["rmse_position_m"]) == pytest.approx(rows[0]["rmse_position_m"])
 
     config = json.loads((out / "config.json").read_text())
-    assert config["horizon"] == 3.0 and config["ts"] == 0.1 and config["p0"] == 5e4
-    assert config["Q_diag"] == [1e4, 1e4, 0, 0, 0, 0]
-    assert config["P_diag"] == [1e3, 1e3, 0, 0, 0, 0]
-    assert config["quick"] is True and len(config["cases"]) == len(rows)
+    controller = config["controller"]
+    assert controller["horizon"] == 3.0 and controller["ts"] == 0.1
+    assert config["estimator"]["p0"] == 5e4
+    assert controller["Q_diag"] == [1e4, 1e4, 0, 0, 0, 0]
+    assert controller["P_diag"] == [1e3, 1e3, 0, 0, 0, 0]
+    assert config["runner"]["quick"] is True and len(config["runs"]) == len(rows)
     assert len(config["theta_star"]) == 18
 
     text = (out / "summary.md").read_text()
@@ -142,8 +140,13 @@ def test_config_rejects_nonsense():
         glider_config(orders=(3,))
     assert isinstance(glider_config(), StudyConfig)
     full = glider_config()
-    assert full.duration >= 400 and full.seeds == 10
+    assert full.cases.duration >= 400 and full.cases.seeds == 10
     json.dumps(full.to_dict())
+    changed = full.replace(p0=1e6, workers=1)
+    assert changed.estimator.p0 == 1e6 and changed.runner.workers == 1
+    assert changed.controller == full.controller
+    with pytest.raises(ValueError, match="unknown study settings"):
+        full.replace(P0=1e6)
 
 
 def test_input_switching_counts_reversals_travel_and_bounds():
@@ -168,15 +171,16 @@ def small_loop(coupled_system, coupled_cost):
     return coupled_system, sac, asap.AdaptiveSAC(sac, estimator)
 
 
-def test_variant_controller_matches_adaptive_and_plain_sac(small_loop):
+def test_adapt_switch_matches_adaptive_and_plain_sac(small_loop):
+    """One program for the variants: AdaptiveSAC with adapt off is plain SAC."""
     system, sac, adaptive = small_loop
     plant = system.with_params([2.2, 0.4])
     theta0 = np.array([3.0, 0.2])
     x0 = [0.4, -0.3, 0.6]
-    variant = VariantController(adaptive)
     batch = asap.simulate_batch(
-        plant, variant, x0, 1.0, np.stack([theta0, theta0]),
-        states=[variant.init_state(theta0, adapt=True), variant.init_state(theta0, adapt=False)],
+        plant, adaptive, x0, 1.0, np.stack([theta0, theta0]),
+        states=[adaptive.init_state(theta0, adapt=True),
+                adaptive.init_state(theta0, adapt=False)],
     )
     ref_adaptive = asap.simulate(plant, adaptive, x0, 1.0, engine="scan", theta=theta0)
     ref_fixed = asap.simulate(plant, sac, x0, 1.0, engine="scan", theta=theta0)
@@ -238,14 +242,13 @@ def test_rate_limits_slow_the_applied_control(small_loop):
 def test_the_estimator_regresses_on_the_applied_control(small_loop):
     """With a slow actuator, last_control (what the estimator and "last" use) is the
     actuator's position, not the command."""
-    from asap.simulation import tell_applied_control
-
     _, sac, adaptive = small_loop
     u = np.array([0.3, -0.2])
-    s = tell_applied_control(sac, sac.init_state(), u)
+    s = sac.with_applied_control(sac.init_state(), u)
     np.testing.assert_array_equal(s.last_control, u)
-    a = tell_applied_control(adaptive, adaptive.init_state(), u)
-    np.testing.assert_array_equal(a.controller.last_control, u)
-    v = VariantController(adaptive)
-    vs = tell_applied_control(v, v.init_state(), u)
-    np.testing.assert_array_equal(vs.inner.controller.last_control, u)
+    np.testing.assert_array_equal(sac.last_control(s), u)
+    for adapt in (True, False):
+        a = adaptive.with_applied_control(adaptive.init_state(adapt=adapt), u)
+        np.testing.assert_array_equal(a.controller.last_control, u)
+        np.testing.assert_array_equal(adaptive.last_control(a), u)
+        assert bool(a.adapt) is adapt

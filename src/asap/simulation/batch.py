@@ -51,8 +51,8 @@ def simulate_batch(
     ``cycle_time`` is the batch's wall time (compilation excluded) divided by cycles
     and runs.
 
-    Main arguments
-    --------------
+    Parameters
+    ----------
     plant:
         The true system (its ``params`` are the true parameters), shared by the runs.
     controller:
@@ -71,8 +71,8 @@ def simulate_batch(
         number of run-cycles (cycles times runs) completed after each chunk, to drive a
         caller's bar.
 
-    Other arguments
-    ---------------
+    Other Parameters
+    ----------------
     substeps:
         RK4 steps per sample for the plant.
     cost:

@@ -147,8 +147,8 @@ def simulate(
 ) -> SimulationResult:
     """Run ``controller`` in closed loop on ``plant`` from ``x0`` for ``t_final`` seconds.
 
-    Main arguments
-    --------------
+    Parameters
+    ----------
     plant:
         The true system (its ``params`` are the true parameters).
     controller:
@@ -169,8 +169,8 @@ def simulate(
     progress:
         Show a progress bar (loop engine).
 
-    Other arguments
-    ---------------
+    Other Parameters
+    ----------------
     ts:
         Sampling period; defaults to (and must equal) ``controller.ts``.
     substeps:

@@ -18,6 +18,7 @@ from asap.controller import SAC
 from asap.cost import QuadraticTrackingCost, wrap_angle
 from asap.models import cart_pendulum
 from asap.plotting import pyplot, save_figure
+from asap.provenance import machine_info
 from asap.simulation import SimulationResult, simulate
 
 HORIZON = 1.2
@@ -79,6 +80,7 @@ def run_cart_pendulum_study(
     """Swing up with each order; write metrics, runs and a figure into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    machine = machine_info()
     start = time.perf_counter()
     runs, results = [], {}
     for order in orders:
@@ -96,6 +98,7 @@ def run_cart_pendulum_study(
         "saclib_reference": SACLIB,
         "runs": runs,
         "wall_time_s": time.perf_counter() - start,
+        "machine": machine,
     }
     write_json(out / "metrics.json", summary)
     write_text(out / "summary.md", markdown_summary(summary))

@@ -208,7 +208,7 @@ def run_study(
         for n, lo, hi in zip(spec.plant.input_names, spec.plant.lower, spec.plant.upper,
                              strict=True)
     }
-    config_dict["cases"] = [
+    config_dict["runs"] = [
         {"variant": c.variant, "zeta": c.zeta, "seed": c.seed, "pattern": c.pattern,
          "theta0": [float(v) for v in c.theta0]}
         for c in cases if c.start is None
