@@ -1,0 +1,364 @@
+"""Render the result tables of the README and the docs from the committed result files.
+
+Every table of measured results in ``README.md`` and ``docs/**/*.md`` sits between
+
+    <!-- render: NAME -->
+    <!-- end render -->
+
+and is generated here from the JSON under ``benchmarks/results/`` (written by the
+commands in ``benchmarks/README.md``), so that a table cannot drift from its file:
+
+    python benchmarks/render.py            # rewrite the tables in place
+    python benchmarks/render.py --check    # exit 1 if a table differs from its files
+
+``tests/test_render.py`` runs the check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+MARKER = re.compile(
+    r"(<!-- render: (?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- end render -->)", re.S
+)
+
+
+def load(relative: str) -> object:
+    """A results file, by its path under ``benchmarks/results/``."""
+    path = RESULTS / relative
+    if not path.is_file():
+        raise FileNotFoundError(f"results file {path} is missing: see benchmarks/README.md")
+    return json.loads(path.read_text())
+
+
+# ---------------------------------------------------------------------- formatting
+def num(value, digits: int = 3) -> str:
+    """A figure for a table: ``n/a`` for none, 3 significant places by default."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return str(value)
+    if abs(value) >= 100:
+        return f"{value:.0f}"
+    if abs(value) >= 10:
+        return f"{value:.1f}"
+    return f"{value:.{digits}g}" if abs(value) < 0.01 else f"{value:.{digits}f}"
+
+
+def ms(value) -> str:
+    return "n/a" if value is None else f"{value:.2f} ms"
+
+
+def pct(value: float) -> str:
+    return f"{value * 100:+.0f} %"
+
+
+def provenance(machine: dict, what: str) -> str:
+    """The line under a table: when, at which commit, on which machine, at what load."""
+    date = (machine.get("date") or "undated")[:10]
+    commit = machine.get("commit") or "an installed copy"
+    cpus = machine.get("cpus_usable") or machine.get("cpus")
+    model = machine.get("cpu_model") or "CPU"
+    load = machine.get("load_average_1_5_15") or machine.get("load_average")
+    load_text = f", load average {load[0]:.2f}" if load else ""
+    return f"*{what}: {date}, commit `{commit}`, {cpus} × {model}{load_text}.*"
+
+
+def table(head: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- the studies
+def study_rows(name: str) -> list[dict]:
+    return load(f"{name}/metrics.json")
+
+
+def find(rows, variant, zeta=None, pattern=None):
+    for r in rows:
+        if r["variant"] != variant or r["controller"] != "sac2":
+            continue
+        if variant == "oracle":
+            return r
+        if math.isclose(r["zeta"], zeta) and r["pattern"] == pattern:
+            return r
+    return None
+
+
+def mixed(rows, variant, zeta) -> list[float]:
+    return sorted(
+        r["rmse_position_m"] for r in rows
+        if r["controller"] == "sac2" and r["variant"] == variant and r["pattern"] == "mixed"
+        and math.isclose(r["zeta"], zeta)
+    )
+
+
+def median(values: list[float]) -> float | None:
+    if not values:
+        return None
+    n = len(values)
+    return values[n // 2] if n % 2 else 0.5 * (values[n // 2 - 1] + values[n // 2])
+
+
+def zetas_of(rows) -> list[float]:
+    seen: list[float] = []
+    for r in rows:
+        if r["variant"] != "oracle" and not any(math.isclose(r["zeta"], z) for z in seen):
+            seen.append(r["zeta"])
+    return seen
+
+
+def study_table(name: str) -> str:
+    """RMSE of the position over the whole run, per initial error (the studies' table)."""
+    rows = study_rows(name)
+    oracle = find(rows, "oracle")["rmse_position_m"]
+    body = []
+    for zeta in zetas_of(rows):
+        a = find(rows, "adaptive", zeta, "uniform")["rmse_position_m"]
+        n = find(rows, "non-adaptive", zeta, "uniform")["rmse_position_m"]
+        am, nm = mixed(rows, "adaptive", zeta), mixed(rows, "non-adaptive", zeta)
+        lost = sum(1 for r in rows if r["controller"] == "sac2" and r["variant"] == "adaptive"
+                   and math.isclose(r["zeta"], zeta) and r["diverged"])
+        body.append([
+            pct(zeta), num(a), f"{a / oracle:.2f}", num(n), f"{n / oracle:.2f}",
+            f"{num(median(am))} [{num(am[-1]) if am else 'n/a'}]",
+            f"{num(median(nm))} [{num(nm[-1]) if nm else 'n/a'}]",
+            f"{sum(1 for v in am if v <= 1.5 * oracle)} of {len(am)}",
+            str(lost),
+        ])
+    timing = load(f"{name}/timing.json")
+    head = ["zeta", "adaptive, uniform", "/ oracle", "non-adaptive, uniform", "/ oracle",
+            "adaptive, mixed: median [max]", "non-adaptive, mixed: median [max]",
+            "mixed adaptive within 1.5 × oracle", "adaptive runs diverged"]
+    runs = len(rows)
+    duration = rows[0]["duration_s"]
+    return "\n".join([
+        f"Position RMSE over the whole run, m (second-order SAC; the oracle's is "
+        f"{num(oracle)} m; {runs} runs of {duration:g} s):",
+        "",
+        table(head, body),
+        "",
+        provenance(timing["machine_at_start"],
+                   f"`asap reproduce {name}`, {timing['wall_s']:.0f} s wall time"),
+    ])
+
+
+def cart_pendulum_table() -> str:
+    data = load("cart-pendulum/metrics.json")
+    body = []
+    for r in data["runs"]:
+        up = "never" if r["upright_from_s"] is None else f"{r['upright_from_s']:.2f} s"
+        body.append([f"asap SAC, order {r['order']}", f"{r['tracking_cost']:.0f}", up,
+                     num(r["upright_last_2s"]), f"{r['max_cart_position_m']:.2f} m",
+                     ms(r["cycle_ms_median"])])
+    ref = data["saclib_reference"]
+    body.append(["saclib (the SAC authors' C++ library, first order)",
+                 f"{ref['tracking_cost']:.0f}", f"{ref['upright_from_s']:.2f} s", "", "", ""])
+    return "\n".join([
+        table(["controller", "tracking cost ½∫eᵀQe", "upright for good from",
+               "upright over the last 2 s", "largest cart excursion", "cycle, median"], body),
+        "",
+        provenance(data["machine"], f"`asap reproduce cart-pendulum`, "
+                   f"{data['wall_time_s']:.0f} s wall time"),
+    ])
+
+
+# ---------------------------------------------------------------------- the benchmark
+def bench() -> dict:
+    return load("bench.json")
+
+
+def bench_cycles() -> str:
+    data = bench()
+    body = []
+    for r in data["cycles"]:
+        p = r.get("prediction") or {}
+        body.append([
+            r["system"], str(r["order"]), num(bool(r["adaptive"])), ms(r["median_ms"]),
+            ms(r["p95_ms"]), ms(r.get("dispatch_ms")),
+            f"{r['compile_s']:.1f} s", num(p.get("max_position_error_m"), 2),
+        ])
+    return "\n".join([
+        table(["system", "order", "adaptive", "median", "p95", "of it dispatch",
+               "compile", "prediction error, m"], body),
+        "",
+        provenance(data["machine"], "`asap bench`"),
+    ])
+
+
+def bench_horizon() -> str:
+    scaling = bench().get("horizon_scaling")
+    if not scaling:
+        return "*Not measured in the committed run.*"
+    body = [[f"{p['horizon_s']:g} s", str(p["horizon_steps"]), ms(p["median_ms"])]
+            for p in scaling["points"]]
+    fit = scaling["fit"]
+    return "\n".join([
+        table(["horizon", "steps", "median cycle"], body),
+        "",
+        f"Fit: {fit['intercept_ms']:.3f} ms + {fit['slope_us_per_step']:.1f} µs per step, "
+        f"largest residual {fit['max_relative_residual'] * 100:.1f} % "
+        f"({scaling['system']}, order {scaling['order']}, "
+        f"{'adaptive' if scaling['adaptive'] else 'plain'}).",
+    ])
+
+
+def bench_nmpc() -> str:
+    baseline = bench().get("baseline")
+    if not baseline or "scenarios" not in baseline:
+        return "*Not measured in the committed run.*"
+    body = []
+    for r in baseline["scenarios"]:
+        n, s = r["nmpc"], r["sac"]
+        body.append([
+            r["scenario"], f"{n['step_ms_median']:.1f} / {n['step_ms_p95']:.0f} ms",
+            f"{s['step_ms_median']:.2f} / {s['step_ms_p95']:.2f} ms", f"{r['speedup']:.0f} ×",
+            num(n["rmse_m"]), num(s["rmse_m"]), num(r["rmse_ratio_sac_over_nmpc"], 2),
+            f"{n['m0_reversals_per_100s']:.0f} / {s['m0_reversals_per_100s']:.0f}",
+        ])
+    return "\n".join([
+        f"The glider, {baseline['duration_s']:g} s per scenario, NMPC (CasADi, IPOPT) and "
+        "second-order SAC in one process, same plant, horizon, tracking cost and bounds:",
+        "",
+        table(["scenario", "NMPC step, median / p95", "SAC step, median / p95", "speed-up",
+               "NMPC RMSE, m", "SAC RMSE, m", "SAC / NMPC", "m0 reversals per 100 s, NMPC / SAC"],
+              body),
+    ])
+
+
+def bench_studies() -> str:
+    studies = bench().get("studies") or {}
+    body = []
+    for name in ("glider", "fish"):
+        s = studies.get(name)
+        if isinstance(s, dict) and s.get("run"):
+            body.append([name, str(s["runs"]), f"{s['wall_s']:.0f} s"])
+    if not body:
+        return "*Not measured in the committed run.*"
+    return table(["study", "runs", "wall time, fresh process, compiled afresh"], body)
+
+
+# ---------------------------------------------------------------------- the README
+def headline() -> str:
+    cart = load("cart-pendulum/metrics.json")
+    cart_rows = []
+    for r in cart["runs"]:
+        up = "never" if r["upright_from_s"] is None else f"{r['upright_from_s']:.2f} s"
+        cart_rows.append([f"asap, order {r['order']}", f"{r['tracking_cost']:.0f}", up,
+                          ms(r["cycle_ms_median"])])
+    ref = cart["saclib_reference"]
+    cart_rows.append(["saclib (C++, first order)", f"{ref['tracking_cost']:.0f}",
+                      f"{ref['upright_from_s']:.2f} s", ""])
+
+    study_rows_ = []
+    for name, focus in (("glider", 0.5), ("fish", 0.9)):
+        rows = study_rows(name)
+        oracle = find(rows, "oracle")["rmse_position_m"]
+        for zeta in (focus, -focus):
+            a = find(rows, "adaptive", zeta, "uniform")["rmse_position_m"]
+            n = find(rows, "non-adaptive", zeta, "uniform")["rmse_position_m"]
+            am, nm = mixed(rows, "adaptive", zeta), mixed(rows, "non-adaptive", zeta)
+            study_rows_.append([name, pct(zeta), num(oracle), num(a), num(n),
+                                num(median(am)), num(median(nm))])
+
+    parts = [
+        "**Cart-pendulum swing-up** (T = 1.2 s, ts = 1/60 s, |u| ≤ 10 m/s², from hanging):",
+        "",
+        table(["controller", "tracking cost", "upright for good from", "cycle"], cart_rows),
+        "",
+        "**The paper's studies**, position RMSE in m over the whole run, second-order SAC "
+        "(uniform: every parameter off by zeta; mixed: each off by zeta in a random "
+        "direction, 10 patterns):",
+        "",
+        table(["study", "zeta", "oracle", "adaptive", "non-adaptive",
+               "adaptive, mixed median", "non-adaptive, mixed median"], study_rows_),
+    ]
+    data = bench()
+    baseline = data.get("baseline")
+    if baseline and "scenarios" in baseline:
+        rows = []
+        for r in baseline["scenarios"]:
+            rows.append([r["scenario"], f"{r['nmpc']['step_ms_median']:.1f} ms",
+                         f"{r['sac']['step_ms_median']:.2f} ms", f"{r['speedup']:.0f} ×",
+                         num(r["nmpc"]["rmse_m"]), num(r["sac"]["rmse_m"])])
+        parts += [
+            "",
+            f"**Against nonlinear MPC** (CasADi and IPOPT, the glider, "
+            f"{baseline['duration_s']:g} s, same plant, horizon, cost and bounds):",
+            "",
+            table(["scenario", "NMPC step", "SAC step", "speed-up", "NMPC RMSE, m",
+                   "SAC RMSE, m"], rows),
+        ]
+    parts += [
+        "",
+        provenance(data["machine"], "Measured"),
+    ]
+    return "\n".join(parts)
+
+
+RENDERERS: dict[str, Callable[[], str]] = {
+    "headline": headline,
+    "cart-pendulum": cart_pendulum_table,
+    "glider-study": lambda: study_table("glider"),
+    "fish-study": lambda: study_table("fish"),
+    "bench-cycles": bench_cycles,
+    "bench-horizon": bench_horizon,
+    "bench-nmpc": bench_nmpc,
+    "bench-studies": bench_studies,
+}
+"""What each marker name renders."""
+
+
+# ---------------------------------------------------------------------- the files
+def rendered(text: str, where: str = "") -> str:
+    """``text`` with every marked table rendered afresh."""
+
+    def fill(match: re.Match) -> str:
+        name = match.group("name")
+        if name not in RENDERERS:
+            raise KeyError(f"{where}: unknown table {name!r}; the tables are {sorted(RENDERERS)}")
+        return f"{match.group(1)}\n{RENDERERS[name]().strip()}\n\n{match.group(4)}"
+
+    return MARKER.sub(fill, text)
+
+
+def marked_files() -> list[Path]:
+    """The README and every docs page (those without markers are left as they are)."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true",
+                        help="change nothing; exit 1 if a table differs from its files")
+    args = parser.parse_args(argv)
+    stale = []
+    for path in marked_files():
+        text = path.read_text()
+        new = rendered(text, str(path.relative_to(ROOT)))
+        if new != text:
+            stale.append(path.relative_to(ROOT))
+            if not args.check:
+                path.write_text(new)
+    if args.check and stale:
+        print("tables out of date (run python benchmarks/render.py): "
+              + ", ".join(map(str, stale)), file=sys.stderr)
+        return 1
+    if not args.check:
+        print("rendered: " + (", ".join(map(str, stale)) if stale else "nothing changed"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
