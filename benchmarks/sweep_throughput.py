@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from asap._io import write_json
-from asap.studies.common import machine_info
+from asap.provenance import machine_info
 from asap.sweep import BatchTask, parse_sweep_config, plan_sweep, run_batch
 
 ZETAS = [0.25, -0.25, 0.5, -0.5]

@@ -10,20 +10,29 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from dask.distributed import LocalCluster
 
 import asap
-import asap.sweep as sweep_module
+import asap.sweep.batch as batch_module
+import asap.sweep.execute as execute_module
 from asap.cli import main
-from asap.studies.common import StudyConfig, StudySpec
+from asap.studies.registry import parameter_error_studies
+from asap.studies.settings import (
+    CaseSettings,
+    ControllerSettings,
+    EstimatorSettings,
+    PlantSettings,
+    StudyConfig,
+)
+from asap.studies.spec import StudySpec
 from asap.sweep import (
+    SweepConfig,
     SweepConfigError,
-    available_systems,
     load_sweep_config,
     parse_sweep_config,
     plan_sweep,
@@ -55,12 +64,16 @@ def _reference(t):
 
 def toy_config(*, seeds=0, orders=(1,), duration=1.0, zetas=(0.5,), **overrides):
     config = StudyConfig(
-        study="toy", horizon=0.5, ts=0.05, duration=float(duration),
-        settle_time=0.5 * float(duration), Q_diag=(3.0, 1.0, 2.0), P_diag=(2.0, 0.5, 1.0),
-        R_diag=(1.0, 1.0), nominal="last", x0=(0.4, -0.3, 0.6), p0=1e3,
-        zetas=tuple(zetas), seeds=int(seeds), orders=tuple(orders),
+        study="toy",
+        controller=ControllerSettings(horizon=0.5, ts=0.05, Q_diag=(3.0, 1.0, 2.0),
+                                      P_diag=(2.0, 0.5, 1.0), R_diag=(1.0, 1.0),
+                                      nominal="last"),
+        estimator=EstimatorSettings(p0=1e3),
+        plant=PlantSettings(x0=(0.4, -0.3, 0.6)),
+        cases=CaseSettings(duration=float(duration), zetas=tuple(zetas), seeds=int(seeds),
+                           settle_time=0.5 * float(duration), orders=tuple(orders)),
     )
-    return replace(config, **overrides) if overrides else config
+    return config.replace(**overrides) if overrides else config
 
 
 def _spec(name, params):
@@ -87,8 +100,8 @@ def unstable_spec():
     return _spec("unstable", {"a": 2.0, "b": -1000.0})
 
 
-# ---------------------------------------------------------------------- helpers
-def toy_sweep(**changes) -> sweep_module.SweepConfig:
+# ---------------------------------------------------------------------- building blocks
+def toy_sweep(**changes) -> SweepConfig:
     return parse_sweep_config({"system": TOY, **GRID, **changes})
 
 
@@ -115,13 +128,13 @@ def by_id(rows):
 def count_batches(monkeypatch) -> list[list[str]]:
     """Record the run ids of every batch that is simulated."""
     seen: list[list[str]] = []
-    original = sweep_module.run_batch
+    original = execute_module.run_batch
 
     def counting(task):
         seen.append([r.run_id for r in task.runs])
         return original(task)
 
-    monkeypatch.setattr(sweep_module, "run_batch", counting)
+    monkeypatch.setattr(execute_module, "run_batch", counting)
     return seen
 
 
@@ -156,7 +169,7 @@ def test_sweep_writes_the_studies_format(reference):
             assert r["final_param_rel_error"] == pytest.approx(0.5, rel=1e-12)
     assert (out / "metrics.csv").read_text().count("\n") == 10
     config = json.loads((out / "config.json").read_text())
-    assert len(config["runs"]) == 9 and config["systems"]["toy"]["duration"] == 1.0
+    assert len(config["runs"]) == 9 and config["systems"]["toy"]["cases"]["duration"] == 1.0
     assert len(list((out / "runs").glob("*.json"))) == 9
     assert not list(out.rglob(".*"))  # no temporary files left behind
     status = json.loads((out / "sweep.json").read_text())
@@ -184,7 +197,7 @@ def test_batched_and_unbatched_runs_agree(tmp_path, reference):
 def test_a_stopped_sweep_resumes_without_redoing_or_losing_runs(tmp_path, monkeypatch,
                                                                 reference):
     out = tmp_path / "resume"
-    original_write = sweep_module.write_run
+    original_write = execute_module.write_run
     written = []
 
     def crash_after_seven(out_dir, row, sid):
@@ -193,10 +206,10 @@ def test_a_stopped_sweep_resumes_without_redoing_or_losing_runs(tmp_path, monkey
         original_write(out_dir, row, sid)
         written.append(row["run_id"])
 
-    monkeypatch.setattr(sweep_module, "write_run", crash_after_seven)
+    monkeypatch.setattr(execute_module, "write_run", crash_after_seven)
     with pytest.raises(KeyboardInterrupt):
         run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
-    monkeypatch.setattr(sweep_module, "write_run", original_write)
+    monkeypatch.setattr(execute_module, "write_run", original_write)
     # what was done is on disk, and the aggregate says the sweep is incomplete
     status = json.loads((out / "sweep.json").read_text())
     assert status["done"] == 7 and status["pending"] == 2 and not status["complete"]
@@ -251,14 +264,14 @@ def test_a_folder_with_other_settings_is_refused(tmp_path, reference):
 # ---------------------------------------------------------------------- failures
 def test_failing_runs_are_recorded_and_the_others_complete(tmp_path, monkeypatch, reference):
     out = tmp_path / "failures"
-    original = sweep_module.run_order
+    original = batch_module.run_order
 
     def failing(spec, config, order, cases, **kwargs):
         if spec.name == "toy" and any(c.zeta == 0.5 for c in cases):
             raise RuntimeError("injected failure")
         return original(spec, config, order, cases, **kwargs)
 
-    monkeypatch.setattr(sweep_module, "run_order", failing)
+    monkeypatch.setattr(batch_module, "run_order", failing)
     config = parse_sweep_config({"system": [TOY, UNSTABLE], **GRID})
     summary = run_sweep(config, out, workers=0, progress=False, cache_dir=None)
     rows = by_id(json.loads((out / "metrics.json").read_text()))
@@ -283,7 +296,7 @@ def test_failing_runs_are_recorded_and_the_others_complete(tmp_path, monkeypatch
     assert json.loads((out / "sweep.json").read_text())["failed"] == 14
 
     # failed runs are done: a plain rerun skips them; retry_failed runs only them
-    monkeypatch.setattr(sweep_module, "run_order", original)
+    monkeypatch.setattr(batch_module, "run_order", original)
     seen = count_batches(monkeypatch)
     assert run_sweep(config, out, workers=0, progress=False, cache_dir=None)["computed"] == 0
     assert seen == []
@@ -298,8 +311,6 @@ def test_failing_runs_are_recorded_and_the_others_complete(tmp_path, monkeypatch
 
 # ---------------------------------------------------------------------- Dask
 def test_the_dask_paths_give_the_same_results(tmp_path, reference):
-    from dask.distributed import LocalCluster
-
     ref = by_id(reference[1]["runs"])
     local = run_sweep(toy_sweep(), tmp_path / "local", workers=1, processes=False,
                       progress=False, cache_dir=None)
@@ -323,8 +334,10 @@ def test_the_dask_paths_give_the_same_results(tmp_path, reference):
     [
         ({}, "'system' is required"),
         ({"system": 3}, "'system' must be a system name"),
-        ({"system": "nosuch"}, "no module 'asap.studies.nosuch'"),
-        ({"system": "cart-pendulum"}, "has no cart_pendulum_config"),
+        ({"system": "nosuch"}, "'system': 'nosuch' is no study; the built-in systems are"),
+        ({"system": "cart-pendulum"}, "'system': 'cart-pendulum' has no parameter-error"),
+        ({"system": "asap.nosuch:toy"}, "'system': 'asap.nosuch:toy': no module 'asap.nosuch'"),
+        ({"system": f"{__name__}:nosuch"}, "has no nosuch_config"),
         ({"system": TOY, "zeta": [0.5]}, r"unknown key\(s\) \['zeta'\]"),
         ({"system": TOY, "orders": [3], "zetas": [0.5]}, "'orders' must be a list of SAC"),
         ({"system": TOY, "variants": ["adaptive", "clever"], "zetas": [0.5]}, "'variants'"),
@@ -366,7 +379,7 @@ def test_bad_configs_found_when_planning_and_reading(tmp_path):
         load_sweep_config(tmp_path / "missing.toml")
     assert main(["sweep", str(bad), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     both = plan_sweep(toy_sweep(rate_limits={"u_b": 1.0}))
-    assert both.configs[TOY].rate_limits == (math.inf, 1.0)
+    assert both.configs[TOY].plant.rate_limits == (math.inf, 1.0)
 
 
 def test_the_example_and_the_built_in_systems_plan():
@@ -377,8 +390,8 @@ def test_the_example_and_the_built_in_systems_plan():
     per_order = 1 + len(config.zetas) * (int(config.uniform) + len(config.seeds)) * 2
     assert len(ids) == per_order * len(config.orders)
     assert ids[0] == "glider-sac2-oracle" and "glider-sac2-adaptive-z+0.5-seed3" in ids
-    assert "glider" in available_systems()
-    for name in {"fish"} & set(available_systems()):  # the fish study, once it exists
+    assert "glider" in parameter_error_studies()
+    for name in {"fish"} & set(parameter_error_studies()):  # the fish study, once it exists
         fish = plan_sweep(parse_sweep_config({"system": name, "zetas": [0.9], "seeds": 2,
                                               "variants": ["adaptive"]}))
         assert [r.run_id for r in fish.runs] == [

@@ -1,0 +1,70 @@
+"""Batched parameter-error sweeps: ``asap sweep CONFIG --out DIR``.
+
+A sweep is a grid of closed-loop runs of a parameter-error study (the glider's, the
+fish's, or any module with the studies' ``<name>_config()`` / ``<name>_spec()``):
+systems x SAC orders x variants (adaptive, non-adaptive, oracle) x initial errors
+(``zeta``, uniform and mixed-sign patterns per seed), described by a TOML file
+(:mod:`~asap.sweep.config`).
+
+How it runs:
+
+* The grid is the studies' own (:mod:`~asap.sweep.grid`):
+  :func:`~asap.studies.cases.make_cases` builds the cases,
+  :func:`~asap.studies.runner.run_order` simulates a batch of them with
+  :func:`~asap.simulate_batch` (``jax.vmap``: one compiled program for every run of a
+  batch), :func:`~asap.studies.metrics.run_metrics` measures each run.
+* Runs are cut into batches of ``batch_size`` runs of one system and SAC order
+  (:mod:`~asap.sweep.batch`). The last batch is padded with copies of its last run
+  (dropped afterwards) so that every batch has the same shapes: a worker process
+  traces and compiles the closed loop once per system and order and reuses it for all
+  its later batches (``programs`` of :func:`~asap.simulate_batch`); JAX's persistent
+  compilation cache also spares the other processes most of the compile time.
+* Batches are tasks of a Dask cluster (``dask.distributed``, :mod:`~asap.sweep.execute`):
+  a :class:`~distributed.LocalCluster` of worker processes by default, an existing
+  scheduler with ``scheduler=``, or this process alone with ``workers=0``.
+* Results are written as each batch comes back, one file per run,
+  ``DIR/runs/<run_id>.json``, atomically (:mod:`~asap.sweep.store`). A sweep started
+  again in the same DIR skips every run that has its file; the aggregate files
+  (``metrics.json``, ``metrics.csv``, in the studies' format) are rebuilt from the run
+  files at the end, and also when the sweep is interrupted.
+* A batch that raises (or whose worker dies) records each of its runs as failed with
+  the error; a run that stopped on a non-finite state or control is recorded as failed
+  with the time it stopped (its metrics still describe the frozen run). The other
+  batches go on. Failed runs count as done; ``retry_failed=True`` runs them again.
+
+The run id (``glider-sac2-adaptive-z+0.5-seed3``) names what varies in the grid; what
+does not (duration, horizon, weights, rate limits, ...) is fingerprinted per system in
+``DIR/settings.json``, and a sweep with other settings is refused in that DIR rather
+than mixing or overwriting results.
+"""
+
+from asap.sweep.batch import BatchTask, make_batches, run_batch
+from asap.sweep.config import (
+    DEFAULT_BATCH_SIZE,
+    SWEEP_KEYS,
+    SweepConfig,
+    SweepConfigError,
+    load_sweep_config,
+    parse_sweep_config,
+)
+from asap.sweep.execute import default_workers, run_sweep, summary_text
+from asap.sweep.grid import Run, SweepPlan, plan_sweep, run_id
+
+__all__ = [
+    "DEFAULT_BATCH_SIZE",
+    "SWEEP_KEYS",
+    "BatchTask",
+    "Run",
+    "SweepConfig",
+    "SweepConfigError",
+    "SweepPlan",
+    "default_workers",
+    "load_sweep_config",
+    "make_batches",
+    "parse_sweep_config",
+    "plan_sweep",
+    "run_batch",
+    "run_id",
+    "run_sweep",
+    "summary_text",
+]

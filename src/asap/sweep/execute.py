@@ -1,0 +1,262 @@
+"""Running a sweep: its batches in this process or on a Dask cluster, then the summary.
+
+:func:`run_sweep` plans the sweep, checks and prepares the output folder, finds the runs
+already done, and hands the other batches to a :class:`~distributed.LocalCluster` of
+worker processes (the default), to an existing scheduler (``scheduler=``) or to this
+process alone (``workers=0``). Each batch's runs are written as it comes back; the
+aggregate files are rebuilt at the end, also when the sweep is interrupted.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import uuid
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from dask.distributed import Client, LocalCluster, as_completed
+from tqdm.auto import tqdm
+
+from asap.compilation import DEFAULT_CACHE_DIR
+from asap.provenance import machine_info
+from asap.sweep.batch import BatchTask, failed_rows, make_batches, run_batch
+from asap.sweep.config import SweepConfig, load_sweep_config
+from asap.sweep.grid import SweepPlan, plan_sweep
+from asap.sweep.store import (
+    check_settings,
+    load_done,
+    write_aggregate,
+    write_config,
+    write_run,
+)
+
+
+def default_workers(batches: int) -> int:
+    """Worker processes of the local cluster: one per core (each XLA program runs on
+    about one core), at most 4 (each process traces and compiles its own programs) and
+    no more than there are batches."""
+    return max(1, min(os.cpu_count() or 1, 4, batches))
+
+
+def _in_process(tasks: Sequence[BatchTask]) -> Iterator[tuple[BatchTask, Any]]:
+    for task in tasks:
+        try:
+            yield task, run_batch(task)
+        except Exception as exc:  # noqa: BLE001 - recorded as the batch's failure
+            yield task, exc
+
+
+def _on_cluster(client: Client, tasks: Sequence[BatchTask]) -> Iterator[tuple[BatchTask, Any]]:
+    token = uuid.uuid4().hex[:8]  # a rerun must not pick up an old sweep's results
+    futures = {
+        client.submit(run_batch, task, key=f"asap-sweep-{task.batch_id}-{token}", pure=False):
+        task
+        for task in tasks
+    }
+    try:
+        for future in as_completed(futures):
+            task = futures[future]
+            try:
+                yield task, future.result()
+            except Exception as exc:  # noqa: BLE001 - incl. KilledWorker: the batch failed
+                yield task, exc
+    finally:
+        # interrupted: do not leave batches running on a cluster that outlives us
+        running = [f for f in futures if not f.done()]
+        if running:
+            client.cancel(running)
+
+
+def run_sweep(
+    sweep: SweepConfig | str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    retry_failed: bool = False,
+    cache_dir: str | os.PathLike | None = DEFAULT_CACHE_DIR,
+    client: Client | None = None,
+    processes: bool = True,
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Run the sweep ``sweep`` into the folder ``out_dir``, skipping the runs done there.
+
+    Parameters
+    ----------
+    sweep:
+        A :class:`~asap.sweep.config.SweepConfig`, or the path of a sweep file (TOML).
+    out_dir:
+        The output folder, made if need be; a folder of the same sweep (or of a smaller
+        grid with the same settings) resumes it.
+    workers:
+        Worker processes of the local Dask cluster (default :func:`default_workers`);
+        ``0`` runs every batch in this process, without Dask.
+    scheduler:
+        Address of a running Dask scheduler (``tcp://host:8786``) to use instead.
+    progress:
+        A progress bar over the runs.
+    retry_failed:
+        Run again the runs recorded as failed.
+    cache_dir:
+        JAX's persistent compilation cache on every worker (``None``: none).
+    client:
+        A ``dask.distributed.Client`` to use instead (the caller closes it).
+    processes:
+        Whether the local cluster's workers are processes (``False``: threads of this
+        process, light, for tests).
+    command:
+        The command line, recorded in ``sweep.json``.
+
+    Returns
+    -------
+    dict
+        ``runs`` (the rows of ``metrics.json``), ``total``, ``ok``, ``failed``,
+        ``computed`` (runs simulated by this call), ``skipped`` (found done),
+        ``complete``, ``wall_s``, ``runs_per_s`` and ``batches`` (timing per batch):
+        what ``sweep.json`` holds.
+
+    Raises
+    ------
+    SweepConfigError
+        If the sweep file or the output folder is not usable (before any run starts).
+    """
+    start = time.perf_counter()
+    if not isinstance(sweep, SweepConfig):
+        sweep = load_sweep_config(sweep)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or workers < 0):
+        raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
+    if scheduler is not None and client is not None:
+        raise ValueError("give scheduler or client, not both")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} exists and is not a folder")
+    plan = plan_sweep(sweep)
+    out.mkdir(parents=True, exist_ok=True)
+    check_settings(out, plan)
+    write_config(out, plan)
+    done = load_done(out, plan, retry_failed=retry_failed)
+    skipped = len(done)
+    pending = [r for r in plan.runs if r.run_id not in done]
+    cache = None if cache_dir is None else str(cache_dir)
+    tasks = make_batches(plan, pending, sweep.batch_size, cache)
+    n_workers = default_workers(len(tasks)) if workers is None else workers
+
+    bar = None
+    if progress:
+        bar = tqdm(total=len(plan.runs), initial=skipped, desc="sweep", unit="run",
+                   dynamic_ncols=True)
+    timings: list[dict] = []
+    computed = 0
+    own: list = []  # cluster objects this call started and must close
+    where = "this process" if tasks else "nothing to run"
+    try:
+        if tasks:
+            if client is None and (scheduler is not None or n_workers > 0):
+                if scheduler is not None:
+                    client = Client(scheduler)
+                    where = f"scheduler {scheduler}"
+                else:
+                    cluster = LocalCluster(
+                        n_workers=n_workers, threads_per_worker=1, processes=processes,
+                        dashboard_address=None, silence_logs=40,  # logging.ERROR
+                    )
+                    own.append(cluster)
+                    client = Client(cluster)
+                    where = f"local cluster of {n_workers} worker " + (
+                        "processes" if processes else "threads")
+                own.insert(0, client)
+            elif client is not None:
+                address = getattr(getattr(client, "scheduler", None), "address", None)
+                where = f"the client's cluster {address}"
+            stream = _in_process(tasks) if client is None else _on_cluster(client, tasks)
+            try:
+                for task, outcome in stream:
+                    if isinstance(outcome, BaseException):
+                        rows = failed_rows(task, plan.specs[task.system], outcome)
+                        timings.append({"batch_id": task.batch_id, "runs": len(task.runs),
+                                        "failed": rows[0]["error"]})
+                    else:
+                        rows, timing = outcome["rows"], outcome["timing"]
+                        timings.append(timing)
+                    for row in rows:
+                        write_run(out, row, task.settings_id)
+                        done[row["run_id"]] = row
+                    computed += len(rows)
+                    if bar is not None:
+                        bar.update(len(rows))
+                        failed = sum(1 for r in done.values() if r.get("status") == "failed")
+                        if failed:
+                            bar.set_postfix_str(f"{failed} failed")
+            finally:
+                stream.close()  # cancels what is still running on a cluster
+    finally:
+        if bar is not None:
+            bar.close()
+        for thing in own:
+            try:
+                thing.close()
+            except Exception:  # noqa: BLE001 - closing must not hide the real error
+                pass
+        # also when interrupted: the aggregate holds every run done so far
+        summary = _aggregate(out, plan, done, skipped, computed, timings, start, where,
+                             command)
+    return summary
+
+
+def _aggregate(out: Path, plan: SweepPlan, done: dict[str, dict], skipped: int, computed: int,
+               timings: list[dict], start: float, where: str, command: str | None) -> dict:
+    """Write ``metrics.json``, ``metrics.csv`` and ``sweep.json`` from the done runs."""
+    rows = [done[r.run_id] for r in plan.runs if r.run_id in done]
+    failed = [r for r in rows if r.get("status") == "failed"]
+    wall = time.perf_counter() - start
+    compute_s = sum(t.get("wall_s", 0.0) for t in timings)
+    status = {
+        "name": plan.sweep.name,
+        "command": command,
+        "total": len(plan.runs),
+        "done": len(rows),
+        "ok": len(rows) - len(failed),
+        "failed": len(failed),
+        "pending": len(plan.runs) - len(rows),
+        "complete": len(rows) == len(plan.runs),
+        "computed": computed,
+        "skipped": skipped,
+        "batch_size": plan.sweep.batch_size,
+        "where": where,
+        "wall_s": wall,
+        "runs_per_s": computed / wall if computed and wall > 0 else None,
+        "failed_runs": [{"run_id": r["run_id"], "error": r.get("error")} for r in failed],
+        "batches": timings,
+        "batch_wall_s_total": compute_s,
+        "machine": machine_info(),
+    }
+    write_aggregate(out, rows, status)
+    return {**status, "runs": rows}
+
+
+def summary_text(summary: Mapping[str, Any], out: str | os.PathLike) -> str:
+    """A few lines for the terminal.
+
+    Parameters
+    ----------
+    summary:
+        What :func:`run_sweep` returned.
+    out:
+        The output folder, for the last line.
+    """
+    lines = [
+        f"{summary['done']} of {summary['total']} runs done: {summary['ok']} ok, "
+        f"{summary['failed']} failed ({summary['computed']} computed now, "
+        f"{summary['skipped']} found done) in {summary['wall_s']:.1f} s on {summary['where']}"
+        + (f", {summary['runs_per_s']:.2f} runs/s" if summary["runs_per_s"] else ""),
+    ]
+    for r in summary["failed_runs"][:10]:
+        lines.append(f"  failed {r['run_id']}: {r['error']}")
+    if len(summary["failed_runs"]) > 10:
+        lines.append(f"  ... and {len(summary['failed_runs']) - 10} more (metrics.json)")
+    lines.append(f"results written to {out}")
+    return "\n".join(lines)
