@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from asap.sweep import (
     parse_sweep_config,
     plan_sweep,
     run_sweep,
+    summary_text,
 )
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sweep.toml"
@@ -249,6 +251,38 @@ def test_a_grown_grid_runs_only_the_new_runs(tmp_path, monkeypatch, reference):
     assert summary["total"] == 6 and summary["skipped"] == 4 and summary["complete"]
 
 
+def test_a_smaller_grid_keeps_the_runs_of_a_larger_one(tmp_path, monkeypatch, reference):
+    """The aggregate holds every run file made with the folder's settings, the grid's
+    runs first; a file made with other settings is left out and named."""
+    out = tmp_path / "shrink"
+    shutil.copytree(reference[0], out)
+    stray = json.loads((out / "runs" / "toy-sac1-oracle.json").read_text())
+    stray["run_id"] = stray["row"]["run_id"] = "toy-sac1-stray"
+    stray["settings_id"] = "0" * 16
+    (out / "runs" / "toy-sac1-stray.json").write_text(json.dumps(stray))
+    seen = count_batches(monkeypatch)
+    small = run_sweep(toy_sweep(seeds=[0], variants=["adaptive"]), out, workers=0,
+                      progress=False, cache_dir=None)
+    assert seen == [] and small["total"] == small["skipped"] == 4 and small["complete"]
+    ref = by_id(reference[1]["runs"])
+    rows = json.loads((out / "metrics.json").read_text())
+    assert set(by_id(rows)) == set(ref) and len(rows) == 9
+    assert [r["run_id"] for r in rows[:4]] == [
+        f"toy-sac1-adaptive-z{z}-{t}" for z in ("+0.5", "-0.5") for t in ("uniform", "seed0")]
+    for rid, row in by_id(rows).items():
+        assert_rows_match(row, ref[rid])
+    assert (out / "metrics.csv").read_text().count("\n") == 10
+    status = json.loads((out / "sweep.json").read_text())
+    assert status["earlier_runs"] == small["earlier_runs"] == 5
+    assert [Path(r["file"]).name for r in status["left_out"]] == ["toy-sac1-stray.json"]
+    assert "other settings" in status["left_out"][0]["why"]
+    assert "toy-sac1-stray.json" in summary_text(small, out)
+    # the larger grid again: nothing to run, and the grid's own order
+    again = run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+    assert seen == [] and again["earlier_runs"] == 0
+    assert [r["run_id"] for r in again["runs"]] == list(ref)
+
+
 def test_a_folder_with_other_settings_is_refused(tmp_path, reference):
     out = tmp_path / "other"
     shutil.copytree(reference[0], out)
@@ -307,6 +341,21 @@ def test_failing_runs_are_recorded_and_the_others_complete(tmp_path, monkeypatch
     for k in raised:
         assert_rows_match(rows[k], by_id(reference[1]["runs"])[k])
     assert retried["failed"] == 9 and retried["ok"] == 9
+
+
+def test_a_sweep_whose_runs_failed_exits_non_zero(tmp_path, capsys):
+    cfg = tmp_path / "failing.toml"
+    cfg.write_text(
+        f'system = "{TOY}"\norders = [1]\nvariants = ["adaptive"]\nzetas = [0.5]\n'
+        "duration = 1.0\n[study]\np0 = -5\n"
+    )
+    out = tmp_path / "failing"
+    assert main(["sweep", str(cfg), "--out", str(out), "--workers", "0", "--no-progress",
+                 "--no-cache"]) == 1
+    text = capsys.readouterr().out
+    assert "1 of 1 runs done: 0 ok, 1 failed" in text
+    assert "1 of 1 runs failed" in text and "p0" in text
+    assert json.loads((out / "sweep.json").read_text())["failed"] == 1
 
 
 # ---------------------------------------------------------------------- Dask
@@ -380,6 +429,29 @@ def test_bad_configs_found_when_planning_and_reading(tmp_path):
     assert main(["sweep", str(bad), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     both = plan_sweep(toy_sweep(rate_limits={"u_b": 1.0}))
     assert both.configs[TOY].plant.rate_limits == (math.inf, 1.0)
+
+
+def test_an_output_that_is_a_file_and_a_config_that_is_a_folder_are_refused(
+        tmp_path, monkeypatch, capsys):
+    """Refused before any run, with the path named (no traceback on the command line)."""
+    seen = count_batches(monkeypatch)
+    taken = tmp_path / "results.txt"
+    taken.write_text("not a sweep")
+    for out in (taken, taken / "sweep"):
+        with pytest.raises(SweepConfigError, match=re.escape(repr(str(out)))):
+            run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+        assert main(["sweep", str(EXAMPLE), "--out", str(out), "--no-progress"]) == 2
+        assert str(out) in capsys.readouterr().err
+    assert taken.read_text() == "not a sweep"
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    with pytest.raises(SweepConfigError, match=re.escape(repr(str(folder))) + " is a folder"):
+        load_sweep_config(folder)
+    out = tmp_path / "never"
+    assert main(["sweep", str(folder), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert str(folder) in err and "is a folder" in err and not out.exists()
+    assert seen == []
 
 
 def test_the_example_and_the_built_in_systems_plan():

@@ -60,7 +60,8 @@ def _sweep(args: argparse.Namespace) -> int:
               "resumes the sweep)", file=sys.stderr)
         return 130
     print(summary_text(summary, args.out))
-    return 0
+    # the epilog's status 1: a script that runs a sweep learns that runs failed
+    return 1 if summary["failed"] else 0
 
 
 def _bench(args: argparse.Namespace) -> int:

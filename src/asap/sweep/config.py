@@ -138,9 +138,15 @@ def load_sweep_config(path: str | os.PathLike) -> SweepConfig:
     FileNotFoundError
         If there is no ``path``.
     SweepConfigError
-        If ``path`` is not valid TOML, or not a valid sweep (:func:`parse_sweep_config`).
+        If ``path`` is a folder, not valid TOML, or not a valid sweep
+        (:func:`parse_sweep_config`).
     """
     path = Path(path)
+    if path.is_dir():
+        raise SweepConfigError(
+            f"sweep file {str(path)!r} is a folder; give the sweep's TOML file (e.g. "
+            "examples/sweep.toml)"
+        )
     if not path.is_file():
         raise FileNotFoundError(f"sweep file {str(path)!r} does not exist")
     text = path.read_text()

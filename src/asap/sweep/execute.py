@@ -25,7 +25,9 @@ from asap.sweep.batch import BatchTask, failed_rows, make_batches, run_batch
 from asap.sweep.config import SweepConfig, load_sweep_config
 from asap.sweep.grid import SweepPlan, plan_sweep
 from asap.sweep.store import (
+    check_output_folder,
     check_settings,
+    earlier_runs,
     load_done,
     write_aggregate,
     write_config,
@@ -113,10 +115,12 @@ def run_sweep(
     Returns
     -------
     dict
-        ``runs`` (the rows of ``metrics.json``), ``total``, ``ok``, ``failed``,
-        ``computed`` (runs simulated by this call), ``skipped`` (found done),
-        ``complete``, ``wall_s``, ``runs_per_s`` and ``batches`` (timing per batch):
-        what ``sweep.json`` holds.
+        ``runs`` (the rows of ``metrics.json``), and what ``sweep.json`` holds: of the
+        grid's runs, ``total``, ``done``, ``ok``, ``failed`` (with ``failed_runs``, their
+        ids and errors), ``computed`` (simulated by this call), ``skipped`` (found
+        done) and ``complete``; ``earlier_runs`` (runs of earlier grids in the folder,
+        kept in ``metrics.json``) and ``left_out`` (run files that are not, and why);
+        ``wall_s``, ``runs_per_s`` and ``batches`` (timing per batch).
 
     Raises
     ------
@@ -124,6 +128,7 @@ def run_sweep(
         If the sweep file or the output folder is not usable (before any run starts).
     """
     start = time.perf_counter()
+    out = check_output_folder(out_dir)
     if not isinstance(sweep, SweepConfig):
         sweep = load_sweep_config(sweep)
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
@@ -131,9 +136,6 @@ def run_sweep(
         raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
     if scheduler is not None and client is not None:
         raise ValueError("give scheduler or client, not both")
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} exists and is not a folder")
     plan = plan_sweep(sweep)
     out.mkdir(parents=True, exist_ok=True)
     check_settings(out, plan)
@@ -209,8 +211,10 @@ def run_sweep(
 
 def _aggregate(out: Path, plan: SweepPlan, done: dict[str, dict], skipped: int, computed: int,
                timings: list[dict], start: float, where: str, command: str | None) -> dict:
-    """Write ``metrics.json``, ``metrics.csv`` and ``sweep.json`` from the done runs."""
+    """Write ``metrics.json``, ``metrics.csv`` and ``sweep.json`` from the done runs
+    and the runs of earlier grids in ``out``."""
     rows = [done[r.run_id] for r in plan.runs if r.run_id in done]
+    kept, left_out = earlier_runs(out, plan)
     failed = [r for r in rows if r.get("status") == "failed"]
     wall = time.perf_counter() - start
     compute_s = sum(t.get("wall_s", 0.0) for t in timings)
@@ -230,12 +234,14 @@ def _aggregate(out: Path, plan: SweepPlan, done: dict[str, dict], skipped: int, 
         "wall_s": wall,
         "runs_per_s": computed / wall if computed and wall > 0 else None,
         "failed_runs": [{"run_id": r["run_id"], "error": r.get("error")} for r in failed],
+        "earlier_runs": len(kept),
+        "left_out": left_out,
         "batches": timings,
         "batch_wall_s_total": compute_s,
         "machine": machine_info(),
     }
-    write_aggregate(out, rows, status)
-    return {**status, "runs": rows}
+    write_aggregate(out, rows + kept, status)
+    return {**status, "runs": rows + kept}
 
 
 def summary_text(summary: Mapping[str, Any], out: str | os.PathLike) -> str:
@@ -258,5 +264,16 @@ def summary_text(summary: Mapping[str, Any], out: str | os.PathLike) -> str:
         lines.append(f"  failed {r['run_id']}: {r['error']}")
     if len(summary["failed_runs"]) > 10:
         lines.append(f"  ... and {len(summary['failed_runs']) - 10} more (metrics.json)")
+    if summary["failed"]:
+        lines.append(f"{summary['failed']} of {summary['total']} runs failed (sweep.json "
+                     "lists them; --retry-failed runs them again)")
+    if summary["earlier_runs"]:
+        lines.append(f"metrics.json also holds {summary['earlier_runs']} runs of earlier "
+                     "grids in this folder, made with the same settings")
+    if summary["left_out"]:
+        lines.append(f"{len(summary['left_out'])} run files left out of metrics.json:")
+        lines += [f"  {r['file']}: {r['why']}" for r in summary["left_out"][:10]]
+        if len(summary["left_out"]) > 10:
+            lines.append(f"  ... and {len(summary['left_out']) - 10} more (sweep.json)")
     lines.append(f"results written to {out}")
     return "\n".join(lines)

@@ -8,7 +8,9 @@ with other settings is refused in that folder rather than mixing or overwriting
 results. ``DIR/config.json`` and ``DIR/sweep.toml`` say what the last sweep ran
 (:func:`write_config`); ``metrics.json``, ``metrics.csv`` (in the studies' format) and
 ``sweep.json`` (the last sweep's status) are rebuilt from the run files
-(:func:`write_aggregate`).
+(:func:`write_aggregate`): the runs of the sweep's grid, then those of earlier grids
+made with the same settings (:func:`earlier_runs`), so that a smaller grid run in the
+folder does not hide the runs of a larger one.
 """
 
 from __future__ import annotations
@@ -27,6 +29,32 @@ from asap.sweep.grid import SweepPlan
 def run_path(out: str | os.PathLike, rid: str) -> Path:
     """The file of the run ``rid`` in the output folder ``out``."""
     return Path(out) / "runs" / f"{rid}.json"
+
+
+def check_output_folder(out: str | os.PathLike) -> Path:
+    """``out`` as a path, if it is a folder or can be made one.
+
+    Raises
+    ------
+    SweepConfigError
+        If ``out`` or the nearest of its parents that exists is not a folder (the message
+        names it).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SweepConfigError(
+            f"output folder {str(out)!r} exists and is not a folder (give a new folder "
+            "or the folder of a sweep to resume)"
+        )
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise SweepConfigError(
+                    f"output folder {str(out)!r} cannot be made: {str(parent)!r} is not a "
+                    "folder"
+                )
+            break
+    return out
 
 
 def _read_settings(out: Path) -> dict[str, Any]:
@@ -120,6 +148,51 @@ def write_run(out: Path, row: dict, sid: str) -> None:
     """Write the result of one run (``row``, made with the settings ``sid``)."""
     write_json(run_path(out, row["run_id"]), {"run_id": row["run_id"], "settings_id": sid,
                                               "row": row})
+
+
+def earlier_runs(out: Path, plan: SweepPlan) -> tuple[list[dict], list[dict]]:
+    """The run files of ``out`` outside the plan's grid: those of earlier, larger grids.
+
+    A run file is kept if its settings are those ``settings.json`` records for its
+    system, the settings every later sweep in the folder was checked against; the
+    others are left out of the aggregate, with the reason.
+
+    Returns
+    -------
+    kept: list of dict
+        The rows of the runs kept, by run id.
+    left_out: list of dict
+        ``file`` and ``why`` of each run file left out.
+    """
+    folder = out / "runs"
+    if not folder.is_dir():
+        return [], []
+    try:
+        stored = _read_settings(out)
+    except SweepConfigError:
+        stored = {}
+    in_grid = {r.run_id for r in plan.runs}
+    kept, left_out = [], []
+    # dot-files are the atomic writer's temporary files, not runs
+    for path in sorted(p for p in folder.glob("*.json") if not p.name.startswith(".")):
+        if path.stem in in_grid:
+            continue
+        try:
+            record = json.loads(path.read_text())
+            row, sid = record["row"], record["settings_id"]
+            system, rid = row["system"], row["run_id"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            left_out.append({"file": str(path), "why": f"not a run record ({exc})"})
+            continue
+        if rid != path.stem:
+            left_out.append({"file": str(path), "why": f"it holds the run {rid!r}"})
+        elif sid != stored.get(system, {}).get("settings_id"):
+            left_out.append({"file": str(path), "why": (
+                f"made with other settings ({sid}) than settings.json records for "
+                f"{system!r}")})
+        else:
+            kept.append(row)
+    return kept, left_out
 
 
 def write_config(out: Path, plan: SweepPlan) -> None:
