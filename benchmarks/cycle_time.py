@@ -2,10 +2,10 @@
 
 Cart-pendulum swing-up settings (T = 1.2 s, ts = 1/60 s, 72 prediction steps), first
 and second order, plain and adaptive (unknown g/l, 1/l and cart damping, discrete RLS),
-timed in closed loop from hanging at rest with :func:`asap.benchmark.time_closed_loop`,
+timed in closed loop from hanging at rest with :func:`asap.bench.time_closed_loop`,
 the same measurement as ``asap bench`` (which times the glider and the fish). The
 adaptive loop's overhead is then timed on the same samples in interleaved pairs
-(:func:`asap.benchmark.paired_overhead`), which takes the machine's drift between
+(:func:`asap.bench.paired_overhead`), which takes the machine's drift between
 separately timed runs out of the difference.
 Run: ``python benchmarks/cycle_time.py [--json FILE] [--repeats N]``.
 """
@@ -16,17 +16,11 @@ import argparse
 
 import asap
 from asap._io import write_json
-from asap.benchmark import (
-    cycle_row,
-    format_cycles,
-    json_ready,
-    machine_info,
-    paired_overhead,
-    time_closed_loop,
-)
+from asap.bench import cycle_row, format_cycles, paired_overhead, time_closed_loop
 from asap.compilation import configure_cpu, cpu_configuration
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum
+from asap.provenance import machine_info
 from asap.studies.cart_pendulum import HORIZON, START, TS, R, swing_up_cost
 
 
@@ -81,10 +75,10 @@ def main() -> None:
           "ones replaying the adaptive runs' states and estimates; "
           "'pos err m' is the cart position's prediction error)")
     if args.json:
-        write_json(args.json, json_ready({
+        write_json(args.json, {
             "machine": machine, "cpu_runtime": cpu, "cycles": rows,
             "overhead": {str(k): v for k, v in overheads.items()},
-        }))
+        })
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from asap import benchmark
+from asap import bench
+from asap._io import json_ready
 from asap.cli import build_parser, main
 
 REQUIRED_CYCLE_KEYS = {
@@ -44,7 +45,7 @@ def check_cycle(row):
     assert len(row["load_average"]) == 3
     p = row["prediction"]
     assert p["horizon_steps"] == row["horizon_steps"]
-    assert math.isclose(p["reference_dt"] * benchmark.FINE_FACTOR, row["dt"])
+    assert math.isclose(p["reference_dt"] * bench.FINE_FACTOR, row["dt"])
     # RK4 at the glider's 0.1 s over its slow motion: far below a millimetre
     for key in ("max_position_error_m", "relative_state_error", "relative_cost_error"):
         assert p[key] is not None and 0.0 <= p[key] < 1e-4, (key, p[key])
@@ -75,7 +76,7 @@ def test_quick_bench_horizon_scaling(quick_results):
     assert (s["system"], s["order"], s["adaptive"]) == ("glider", 1, False)
     steps = [p["horizon_steps"] for p in s["points"]]
     assert steps == sorted(steps) and len(set(steps)) == len(steps) >= 3
-    assert [p["horizon_s"] for p in s["points"]] == list(benchmark.QUICK_SCALING_HORIZONS["glider"])
+    assert [p["horizon_s"] for p in s["points"]] == list(bench.QUICK_SCALING_HORIZONS["glider"])
     for p in s["points"]:
         assert p["p95_ms"] >= p["median_ms"] > 0.0
     fit = s["fit"]
@@ -101,7 +102,7 @@ def test_quick_bench_targets(quick_results):
 def test_baseline_side_by_side():
     """One short scenario (first-order SAC only to compile quickly; the command uses 2)."""
     pytest.importorskip("casadi")
-    b = benchmark.run_baseline(duration=1.0, scenarios=("true-params",), order=1)
+    b = bench.run_baseline(duration=1.0, scenarios=("true-params",), order=1)
     for key in ("nmpc_step_ms_median", "sac_step_ms_median", "nmpc_rmse_m", "sac_rmse_m",
                 "nmpc_step_ms_p95", "sac_step_ms_p95", "speedup", "goal_met"):
         assert key in b
@@ -113,9 +114,9 @@ def test_baseline_side_by_side():
     # one second from on the reference: both are still on it
     assert 0.0 <= b["sac_rmse_m"] < 0.05 and 0.0 <= b["nmpc_rmse_m"] < 0.05
     assert b["settings"]["sac"]["order"] == 1
-    targets = {t["name"]: t for t in benchmark.evaluate_targets([], None, b)}
+    targets = {t["name"]: t for t in bench.evaluate_targets([], None, b)}
     assert targets["nmpc_speedup"]["met"] == (b["speedup"] >= 100.0)
-    json.dumps(benchmark.json_ready(b), allow_nan=False)
+    json.dumps(json_ready(b), allow_nan=False)
 
 
 # ---------------------------------------------------------------------- cheap pieces
@@ -131,11 +132,11 @@ def test_paired_overhead_replays_the_recorded_run():
     estimator = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=5e4), TS)
     theta0 = 1.3 * np.asarray(system.params)  # wrong start: the estimates move
     record: list = []
-    benchmark.time_closed_loop(asap.AdaptiveSAC(sac, estimator), system, START, 10,
+    bench.time_closed_loop(asap.AdaptiveSAC(sac, estimator), system, START, 10,
                                theta=theta0, warmup=2, record=record)
     assert len(record) == 12
     assert np.ptp(np.stack([theta for _, theta in record]), axis=0).max() > 1e-3
-    out = benchmark.paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, record,
+    out = bench.paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, record,
                                     theta=theta0, warmup=2)
     assert out["cycles_timed"] == 10
     # the adaptive cycle fed the recorded states estimated what was recorded
@@ -145,17 +146,17 @@ def test_paired_overhead_replays_the_recorded_run():
     for key in ("overhead", "paired_overhead", "a_a"):
         assert math.isfinite(out[key])
     with pytest.raises(ValueError, match="more than warmup"):
-        benchmark.paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, record[:2], warmup=2)
+        bench.paired_overhead(asap.AdaptiveSAC(sac, estimator), sac, record[:2], warmup=2)
 
 
 def test_linear_fit():
-    fit = benchmark.linear_fit([10, 20, 40, 80], [0.3 + 0.01 * n for n in (10, 20, 40, 80)])
+    fit = bench.linear_fit([10, 20, 40, 80], [0.3 + 0.01 * n for n in (10, 20, 40, 80)])
     assert math.isclose(fit["intercept_ms"], 0.3) and math.isclose(fit["slope_us_per_step"], 10.0)
     assert math.isclose(fit["r2"], 1.0) and fit["max_relative_residual"] < 1e-12
-    bent = benchmark.linear_fit([10, 20, 40, 80], [0.1 * (n / 10) ** 2 for n in (10, 20, 40, 80)])
+    bent = bench.linear_fit([10, 20, 40, 80], [0.1 * (n / 10) ** 2 for n in (10, 20, 40, 80)])
     assert bent["max_relative_residual"] > 0.1
     with pytest.raises(ValueError, match="two different horizon lengths"):
-        benchmark.linear_fit([10, 10], [1.0, 1.0])
+        bench.linear_fit([10, 10], [1.0, 1.0])
 
 
 def test_targets_with_synthetic_rows():
@@ -163,7 +164,7 @@ def test_targets_with_synthetic_rows():
            "median_ms": 0.4, "compile_s": 6.0}
     fish = [dict(row, system="fish", horizon_s=10.0, median_ms=m) for m in (0.5, 1.2)]
     scaling = {"fit": {"max_relative_residual": 0.02}}
-    t = {x["name"]: x for x in benchmark.evaluate_targets([row, *fish], scaling)}
+    t = {x["name"]: x for x in bench.evaluate_targets([row, *fish], scaling)}
     assert t["glider_sac2_adaptive_median_ms"]["met"] is True
     assert t["fish_cycle_median_ms"]["measured"] == 1.2
     assert t["fish_cycle_median_ms"]["met"] is False
@@ -171,29 +172,29 @@ def test_targets_with_synthetic_rows():
     assert t["horizon_linearity_max_relative_residual"]["met"] is True
 
 
-def testjson_ready_refuses_nothing_json_cannot_hold():
-    out = benchmark.json_ready({"a": np.float64("nan"), "b": (np.int64(3), np.bool_(True)),
-                                 "c": np.arange(2.0)})
+def test_json_ready_refuses_nothing_json_cannot_hold():
+    out = json_ready({"a": np.float64("nan"), "b": (np.int64(3), np.bool_(True)),
+                      "c": np.arange(2.0)})
     assert out == {"a": None, "b": [3, True], "c": [0.0, 1.0]}
 
 
 def test_bad_arguments():
     with pytest.raises(ValueError, match="systems must be among"):
-        benchmark.run_bench(systems=["moon"])
+        bench.run_bench(systems=["moon"])
     with pytest.raises(ValueError, match="orders must be"):
-        benchmark.run_bench(orders=[3])
+        bench.run_bench(orders=[3])
     with pytest.raises(ValueError, match="baseline must be"):
-        benchmark.run_bench(baseline="mpc")
+        bench.run_bench(baseline="mpc")
     with pytest.raises(ValueError, match="give baseline='nmpc'"):
-        benchmark.run_bench(duration=10.0)
+        bench.run_bench(duration=10.0)
     with pytest.raises(ValueError, match="cycles must be"):
-        benchmark.run_bench(cycles=0)
+        bench.run_bench(cycles=0)
     with pytest.raises(ValueError, match="system must be one of"):
-        benchmark.load_system("moon")
+        bench.load_system("moon")
     with pytest.raises(ValueError, match="scenarios must be"):
-        benchmark.run_baseline(scenarios=("storm",))
+        bench.run_baseline(scenarios=("storm",))
     with pytest.raises(ValueError, match="duration must be"):
-        benchmark.run_baseline(duration=-1.0)
+        bench.run_baseline(duration=-1.0)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["bench", "--baseline", "mpc"])
 
@@ -210,6 +211,6 @@ def test_bench_options_parse():
 
 def test_run_studies_reports_a_failed_study_process():
     """Studies run in fresh processes; one that fails says which and why."""
-    ghost = benchmark.BenchSystem("moon", None, None, None)
+    ghost = bench.BenchSystem("moon", None, None, None)
     with pytest.raises(RuntimeError, match="the moon study failed .*system must be one of"):
-        benchmark.run_studies([ghost], quick=True)
+        bench.run_studies([ghost], quick=True)

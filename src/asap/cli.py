@@ -8,7 +8,7 @@ import shlex
 import sys
 from collections.abc import Sequence
 
-from asap.benchmark import format_report, run_bench
+from asap.bench import format_report, run_bench
 from asap.compilation import DEFAULT_CACHE_DIR, backend_started, configure_cpu
 from asap.identification import identify_fish
 from asap.studies.registry import STUDIES, get_study
