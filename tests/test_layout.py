@@ -58,14 +58,15 @@ def _is_type_checking(node: ast.If) -> bool:
     )
 
 
-def top_level_imports(tree: ast.Module):
-    """Import nodes executed when the module is imported (not under TYPE_CHECKING)."""
+def top_level_imports(tree: ast.Module, type_checking: bool = False):
+    """Import nodes at a module's top level: those executed when it is imported, and
+    with ``type_checking`` also those under ``if TYPE_CHECKING:`` (never executed)."""
     stack = list(tree.body)
     while stack:
         node = stack.pop(0)
         if isinstance(node, ast.Import | ast.ImportFrom):
             yield node
-        elif isinstance(node, ast.If) and not _is_type_checking(node):
+        elif isinstance(node, ast.If) and (type_checking or not _is_type_checking(node)):
             stack[:0] = node.body + node.orelse
         elif isinstance(node, ast.Try):
             stack[:0] = node.body + node.orelse + node.finalbody
@@ -144,6 +145,22 @@ def test_importing_asap_loads_no_module_that_imports_it_back():
     assert find_cycle(sub) is None
 
 
+def test_importing_asap_starts_no_computation():
+    """JAX fixes its CPU settings when its backend starts (asap.compilation.configure_cpu
+    must come before): importing any of asap, the command line included, must not."""
+    names = [n for n in modules() if n not in ("asap.baselines.nmpc", "asap.__main__")]
+    code = (
+        "import importlib, sys\n"
+        f"for name in {names!r}:\n"
+        "    importlib.import_module(name)\n"
+        "from asap.compilation import backend_started\n"
+        "print(backend_started())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT).stdout.split()
+    assert out[-1] == "False"
+
+
 def test_no_private_name_is_imported_from_another_module():
     offences = []
     for name, path in modules().items():
@@ -160,7 +177,7 @@ def test_imports_are_at_the_top_of_their_modules():
     offences = []
     for name, path in modules().items():
         tree = ast.parse(path.read_text())
-        top = set(map(id, top_level_imports(tree)))
+        top = set(map(id, top_level_imports(tree, type_checking=True)))
         for node in ast.walk(tree):
             if isinstance(node, ast.Import | ast.ImportFrom) and id(node) not in top:
                 targets = [a.name for a in node.names] if isinstance(node, ast.Import) else [

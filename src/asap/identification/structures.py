@@ -46,8 +46,10 @@ class Structure:
         ``q -> p`` (:data:`N_RAW` values), traceable by JAX.
     lower, upper:
         Bounds on ``q`` (``-inf``/``inf`` where a value is unbounded).
-    start:
-        The fallback start of the fit (the batch least squares gives the other).
+    fallback:
+        ``() -> q``: the fallback start of the fit (the batch least squares gives the
+        other), a function so that defining the structures computes nothing (importing
+        asap must not start JAX's backend, which fixes its CPU settings).
     description:
         One line for the reports.
     """
@@ -57,8 +59,13 @@ class Structure:
     to_raw: Callable[[jax.Array], jax.Array]
     lower: np.ndarray
     upper: np.ndarray
-    start: np.ndarray
+    fallback: Callable[[], np.ndarray]
     description: str = ""
+
+    @property
+    def start(self) -> np.ndarray:
+        """The fallback start of the fit."""
+        return np.asarray(self.fallback(), dtype=np.float64)
 
     @property
     def size(self) -> int:
@@ -91,7 +98,7 @@ STRUCTURES: dict[str, Structure] = {
         lambda q: raw_vector(lumped_from_reduced(q[:7])),
         PAPER_LOWER,
         PAPER_UPPER,
-        PAPER_START,
+        lambda: PAPER_START,
         "(33)-(35), all lumps from one physical set (m1 as the mass unit)",
     ),
     "free": Structure(
@@ -100,7 +107,7 @@ STRUCTURES: dict[str, Structure] = {
         lambda q: raw_vector(q[:11]),
         np.full(11, -_INF),
         np.full(11, _INF),
-        np.asarray(lumped_from_reduced(jnp.asarray(PAPER_START))),
+        lambda: np.asarray(lumped_from_reduced(jnp.asarray(PAPER_START))),
         "(33)-(35), eleven unconstrained lumps",
     ),
     "paper+linear_yaw": Structure(
@@ -109,7 +116,7 @@ STRUCTURES: dict[str, Structure] = {
         lambda q: raw_vector(lumped_from_reduced(q[:7]), q[7]),
         np.append(PAPER_LOWER, 0.0),
         np.append(PAPER_UPPER, _INF),
-        np.append(PAPER_START, 1.0),
+        lambda: np.append(PAPER_START, 1.0),
         "(33)-(35) from one physical set, plus linear yaw damping -d omega in (35)",
     ),
     "paper+bias_offset": Structure(
@@ -118,7 +125,7 @@ STRUCTURES: dict[str, Structure] = {
         lambda q: raw_vector(lumped_from_reduced(q[:7]), 0.0, q[7]),
         np.append(PAPER_LOWER, -BIAS_OFFSET_BOUND),
         np.append(PAPER_UPPER, BIAS_OFFSET_BOUND),
-        np.append(PAPER_START, 0.0),
+        lambda: np.append(PAPER_START, 0.0),
         "(33)-(35) from one physical set, tail bias alpha_0 + offset (a misaligned tail)",
     ),
     "paper+linear_yaw+bias_offset": Structure(
@@ -127,7 +134,7 @@ STRUCTURES: dict[str, Structure] = {
         lambda q: raw_vector(lumped_from_reduced(q[:7]), q[7], q[8]),
         np.append(PAPER_LOWER, [0.0, -BIAS_OFFSET_BOUND]),
         np.append(PAPER_UPPER, [_INF, BIAS_OFFSET_BOUND]),
-        np.append(PAPER_START, [1.0, 0.0]),
+        lambda: np.append(PAPER_START, [1.0, 0.0]),
         "both extensions: linear yaw damping and a tail bias offset",
     ),
 }

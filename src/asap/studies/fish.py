@@ -37,11 +37,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asap.compilation import DEFAULT_CACHE_DIR
 from asap.cost import QuadraticTrackingCost
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
-from asap.simulation import SimulationResult
-from asap.compilation import DEFAULT_CACHE_DIR
 from asap.plotting import pyplot, save_figure
+from asap.simulation import SimulationResult
 from asap.studies.cases import zeta_label
 from asap.studies.figures import focus
 from asap.studies.report import find_run, fmt, rmse_table, select

@@ -23,9 +23,9 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from asap.compilation import DEFAULT_CACHE_DIR
 from asap.cost import QuadraticTrackingCost
 from asap.models.glider import M0_BOUND, RP1_BOUND, glider
-from asap.compilation import DEFAULT_CACHE_DIR
 from asap.studies.cases import zeta_label
 from asap.studies.report import find_run, fmt, select
 from asap.studies.runner import run_study
