@@ -31,7 +31,11 @@ def as_square_matrix(name: str, value, size: int) -> np.ndarray:
 
     A scalar is taken as ``value * I`` and a vector as a diagonal.
     """
-    arr = np.asarray(value, dtype=np.float64)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be a number, a vector or a matrix of numbers, "
+                        f"got {value!r}") from exc
     if arr.ndim == 0:
         arr = arr * np.eye(size)
     elif arr.ndim == 1:
@@ -95,8 +99,19 @@ def as_bounds(name: str, bounds, size: int) -> tuple[np.ndarray, np.ndarray]:
         lower, upper = bounds
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a pair (lower, upper)") from exc
-    lower = np.broadcast_to(np.asarray(lower, dtype=np.float64), (size,)).copy()
-    upper = np.broadcast_to(np.asarray(upper, dtype=np.float64), (size,)).copy()
+    parts = []
+    for side, value in (("lower", lower), ("upper", upper)):
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{name}: the {side} bound must be numbers, got {value!r}") from exc
+        if arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] != size):
+            raise ValueError(
+                f"{name}: the {side} bound must be a scalar or hold {size} values (one per "
+                f"entry), got shape {arr.shape}"
+            )
+        parts.append(np.broadcast_to(arr, (size,)).copy())
+    lower, upper = parts
     if np.any(np.isnan(lower)) or np.any(np.isnan(upper)):
         raise ValueError(f"{name} must not contain NaN")
     bad = np.nonzero(lower > upper)[0]

@@ -39,9 +39,16 @@ def as_rate_limits(rate_limits, system: System) -> np.ndarray | None:
             [float(rate_limits.get(name, np.inf)) for name in system.input_names]
         )
     else:
-        rates = np.broadcast_to(
-            np.asarray(rate_limits, dtype=np.float64), (system.n_inputs,)
-        ).copy()
+        try:
+            rates = np.asarray(rate_limits, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"rate_limits must be numbers, got {rate_limits!r}") from exc
+        if rates.ndim > 1 or (rates.ndim == 1 and rates.shape[0] != system.n_inputs):
+            raise ValueError(
+                f"rate_limits must hold one rate per input {list(system.input_names)} (or "
+                f"one number for all), got {rates.tolist()}"
+            )
+        rates = np.broadcast_to(rates, (system.n_inputs,)).copy()
     if np.any(np.isnan(rates)) or np.any(rates <= 0.0):
         raise ValueError(f"rate_limits must be positive (inf for unlimited), got {rates}")
     return rates

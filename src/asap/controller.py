@@ -273,6 +273,24 @@ class SAC(RealtimeMixin):
             raise ValueError(f"backtracks must be a non-negative integer, got {backtracks}")
         dt = ts / steps_per_sample
         horizon_steps = int(math.ceil(horizon / dt - 1e-9))
+        if abs(horizon_steps * dt - horizon) > 1e-9 * horizon:
+            raise ValueError(
+                f"horizon ({horizon} s) must be a whole number of prediction steps of "
+                f"{dt:g} s (ts / steps_per_sample); {horizon / dt:.4g} steps: use "
+                f"{(horizon_steps - 1) * dt:g} or {horizon_steps * dt:g} s"
+            )
+        tau_exponent = as_positive("tau_exponent", tau_exponent)
+        try:
+            desired_sensitivity = float(desired_sensitivity)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"desired_sensitivity must be a number, got {desired_sensitivity!r}"
+            ) from exc
+        if not (math.isfinite(desired_sensitivity) and desired_sensitivity < 0):
+            raise ValueError(
+                "desired_sensitivity must be a finite negative number (the cost should "
+                f"fall), got {desired_sensitivity!r}"
+            )
         max_duration = 8 * ts if max_duration is None else as_positive("max_duration", max_duration)
         if max_duration < ts * (1 - 1e-9):
             raise ValueError(f"max_duration ({max_duration} s) must be at least ts ({ts} s)")
@@ -299,9 +317,16 @@ class SAC(RealtimeMixin):
                 raise ValueError(f"nominal must be 'zero', 'last' or a vector, got {nominal!r}")
             self.nominal: str | np.ndarray = nominal
         else:
-            self.nominal = np.clip(
-                as_vector("nominal", nominal, system.n_inputs), system.lower, system.upper
-            )
+            vector = as_vector("nominal", nominal, system.n_inputs)
+            outside = np.nonzero((vector < system.lower) | (vector > system.upper))[0]
+            if outside.size:
+                j = int(outside[0])
+                raise ValueError(
+                    f"nominal {vector.tolist()} lies outside the input bounds: input "
+                    f"'{system.input_names[j]}' = {vector[j]} is not in "
+                    f"[{system.lower[j]}, {system.upper[j]}]"
+                )
+            self.nominal = vector
         self.settings = SACSettings(
             horizon_steps=horizon_steps,
             dt=dt,

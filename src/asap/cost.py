@@ -54,7 +54,7 @@ class Cost:
         return None
 
     def check(self, n_states: int) -> None:
-        """Check that the cost maps an ``(n,)`` state and a time to a finite scalar."""
+        """Check that the cost maps an ``(n,)`` state and a time to a floating-point scalar."""
         x = jnp.zeros(n_states)
         for label, fn in (("running", self.running_cost), ("terminal", self.terminal_cost)):
             try:
@@ -65,6 +65,12 @@ class Cost:
                 ) from exc
             if jnp.shape(val) != ():
                 raise ValueError(f"cost.{label}(x, t) must return a scalar, got {jnp.shape(val)}")
+            if not jnp.issubdtype(jnp.asarray(val).dtype, jnp.floating):
+                raise TypeError(
+                    f"cost.{label}(x, t) must return a floating-point scalar, got "
+                    f"{jnp.asarray(val).dtype}"
+                )
+
 
 
 class QuadraticTrackingCost(Cost):
@@ -91,14 +97,23 @@ class QuadraticTrackingCost(Cost):
         *,
         angle_states: Sequence[int] = (),
     ) -> None:
-        Qm = np.asarray(Q, dtype=np.float64)
+        try:
+            Qm = np.asarray(Q, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"Q must be a vector or matrix of numbers, got {Q!r}") from exc
         n = Qm.shape[0] if Qm.ndim >= 1 else None
         if n is None:
             raise ValueError("Q must be a vector (diagonal) or an (n, n) matrix")
         Qm = as_symmetric("Q", Qm, n, definite=False)
         Pm = as_symmetric("P", P, n, definite=False)
         if not callable(reference):
-            ref_const = jnp.asarray(np.asarray(reference, dtype=np.float64))
+            try:
+                ref_const = jnp.asarray(np.asarray(reference, dtype=np.float64))
+            except (TypeError, ValueError) as exc:
+                raise TypeError(
+                    f"reference must be a function of t or a vector of numbers, got "
+                    f"{reference!r}"
+                ) from exc
             if ref_const.shape != (n,):
                 raise ValueError(f"reference must have shape ({n},), got {ref_const.shape}")
 
@@ -108,6 +123,8 @@ class QuadraticTrackingCost(Cost):
         xd = reference(jnp.asarray(0.0))
         if jnp.shape(xd) != (n,):
             raise ValueError(f"reference(t) must return shape ({n},), got {jnp.shape(xd)}")
+        if not bool(jnp.all(jnp.isfinite(xd))):
+            raise ValueError(f"reference(0) must be finite, got {np.asarray(xd)}")
         angles = tuple(int(i) for i in angle_states)
         if any(i < 0 or i >= n for i in angles):
             raise ValueError(f"angle_states must be state indices in [0, {n}), got {angles}")

@@ -197,18 +197,69 @@ class System:
                 f"dynamics must return an array of shape ({self.n_states},), "
                 f"got {xdot.shape[1:]}"
             )
+        if not jnp.issubdtype(xdot.dtype, jnp.floating):
+            raise TypeError(
+                f"dynamics must return floating-point values, got {xdot.dtype}: write "
+                "1.0 rather than 1, or return jnp.asarray(..., dtype=float)"
+            )
         if not bool(jnp.all(jnp.isfinite(xdot))):
             raise ValueError(
                 "dynamics returned non-finite values at the sample states; pass "
                 "sample_states (or state_scale) where the model is defined"
             )
+        check_reads_only_its_params(self, states, inputs, xdot)
         check_control_affine(self, states, inputs)
+
+
+def check_reads_only_its_params(system: System, states, inputs, xdot) -> None:
+    """Raise ``ValueError`` if ``dynamics`` reads parameters beyond the ``p`` given.
+
+    JAX clamps an index past the end of an array, so a model that reads ``theta[1]``
+    given one parameter silently sees ``theta[0]`` twice. The model is evaluated with
+    ``theta`` extended by NaN: if a NaN reaches the output, the model read past the end.
+    A model that cannot take a longer ``theta`` (it unpacks it, say) cannot read past
+    its end either, and passes.
+    """
+    extended = jnp.concatenate([jnp.asarray(system.params), jnp.full(2, jnp.nan)])
+    try:
+        wide = jax.vmap(lambda x, u: system.dynamics(x, u, extended))(
+            jnp.asarray(states), jnp.asarray(inputs)
+        )
+    except Exception:  # noqa: BLE001 - a model that refuses a longer theta is fine
+        return
+    if wide.shape == xdot.shape and not bool(jnp.all(jnp.isfinite(wide))):
+        raise ValueError(
+            f"the model '{system.name}' reads more parameters than the {system.n_params} "
+            f"given (params {list(system.param_names)}): JAX would clamp theta[{system.n_params}] "
+            "and later to the last one. Pass every parameter the model reads (and index "
+            "theta from the start, not with theta[-1])."
+        )
+
+
+def input_extremes(system: System) -> tuple[np.ndarray, np.ndarray]:
+    """Inputs at the ends of the input box, where a clip or a saturation inside a model
+    shows (an unbounded side is taken at 10): ``(single, corners)``, each input alone at
+    its lower and its upper end ``(2 m, m)``, and the box's corners ``(2^m, m)`` (for
+    ``m <= 6``; the single ones otherwise)."""
+    lo = np.where(np.isfinite(system.lower), system.lower, -10.0)
+    hi = np.where(np.isfinite(system.upper), system.upper, 10.0)
+    m = system.n_inputs
+    single = np.zeros((2 * m, m))
+    for j in range(m):
+        single[2 * j, j], single[2 * j + 1, j] = lo[j], hi[j]
+    if m > 6:
+        return single, single
+    grid = np.array(np.meshgrid(*([[0.0, 1.0]] * m), indexing="ij")).reshape(m, -1).T
+    return single, lo + (hi - lo) * grid
 
 
 def check_control_affine(system: System, states: np.ndarray, inputs: np.ndarray) -> None:
     """Raise :class:`NotControlAffineError` unless ``f`` is affine in ``u`` at the samples.
 
-    The test is exact for an affine map: the second derivative of ``f`` in ``u`` vanishes.
+    Two tests, both exact for an affine map: the second derivative of ``f`` in ``u``
+    vanishes at the sample inputs, and ``f(x, u) = f(x, 0) + h(x) u`` holds at the ends
+    and corners of the input box (a model that clips or saturates its input has a zero
+    second derivative almost everywhere, but is not affine over the box).
     """
     theta = jnp.asarray(system.params)
     d2f = jax.vmap(lambda x, u: jax.hessian(system.dynamics, argnums=1)(x, u, theta))(
@@ -232,3 +283,33 @@ def check_control_affine(system: System, states: np.ndarray, inputs: np.ndarray)
             "them back to the physical inputs, or linearise the input map about the "
             "nominal control."
         )
+    single, corners = input_extremes(system)
+
+    def affine_gap(x, points):
+        zero = jnp.zeros(system.n_inputs)
+        g = system.dynamics(x, zero, theta)
+        h = jax.jacfwd(system.dynamics, argnums=1)(x, zero, theta)
+        f = jax.vmap(lambda u: system.dynamics(x, u, theta))(points)
+        return jnp.max(jnp.abs(f - g - points @ h.T), axis=1), jnp.max(jnp.abs(f))
+
+    for points, alone in ((single, True), (corners, False)):
+        gaps, sizes = jax.vmap(affine_gap, in_axes=(0, None))(
+            jnp.asarray(states), jnp.asarray(points)
+        )
+        gap = np.asarray(jnp.max(gaps, axis=0))  # per input point
+        size = 1.0 + float(jnp.max(sizes))
+        bad = np.nonzero(gap > 1e-8 * max(scale, size))[0]
+        if bad.size:
+            i = int(bad[0])
+            where = (
+                f"input '{system.input_names[i // 2]}' at its "
+                f"{'lower' if i % 2 == 0 else 'upper'} bound" if alone
+                else "a corner of the input box"
+            )
+            raise NotControlAffineError(
+                f"the model '{system.name}' is not control-affine over its input bounds: "
+                f"f(x, u) departs from f(x, 0) + h(x) u by {gap[i]:.3g} with {where}. A "
+                "clip, saturation or other nonlinearity of u inside the model breaks "
+                "single-action control: give the bounds as input_bounds instead, or "
+                "introduce virtual inputs that enter affinely."
+            )

@@ -17,9 +17,11 @@ from asap.simulation.closed_loop import (
     simulate,
 )
 from asap.simulation.plant import plant_step
-from asap.simulation.result import SimulationResult, build_result
+from asap.simulation.result import Divergence, ResultFileError, SimulationResult, build_result
 
 __all__ = [
+    "Divergence",
+    "ResultFileError",
     "SimulationResult",
     "build_result",
     "closed_loop",

@@ -18,8 +18,8 @@ from asap.actuators import as_rate_limits
 from asap.compilation import compile_lowered
 from asap.controller import Controller
 from asap.cost import Cost
-from asap.simulation.closed_loop import closed_loop_steps, cycles_in, initial_carry
-from asap.simulation.result import SimulationResult, build_result
+from asap.simulation.closed_loop import check_run, closed_loop_steps, initial_carry
+from asap.simulation.result import Divergence, SimulationResult, build_result
 from asap.system import System
 
 ProgressCallback = Callable[[int], None]
@@ -42,6 +42,7 @@ def simulate_batch(
     workers: int = 1,
     compiler_options: Mapping[str, Any] | None = None,
     programs: MutableMapping[Any, Any] | None = None,
+    divergence: Divergence | None = None,
 ) -> list[SimulationResult]:
     """Run a batch of closed loops that share a plant and a controller structure.
 
@@ -66,6 +67,8 @@ def simulate_batch(
         ``(B, p)`` the controllers' initial parameters, one row per run.
     rate_limits:
         Slow actuators, as for :func:`~asap.simulate`.
+    divergence:
+        Bounds past which a run counts as diverged, as for :func:`~asap.simulate`.
     progress:
         ``True`` shows a progress bar over the cycles; a callable is called with the
         number of run-cycles (cycles times runs) completed after each chunk, to drive a
@@ -119,21 +122,21 @@ def simulate_batch(
     t_final = as_positive("t_final", t_final)
     rates = as_rate_limits(rate_limits, plant)
     ts = controller.ts
-    K = cycles_in(t_final, ts)
     if not isinstance(workers, int | np.integer) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     if chunks is None:
         chunks = 20 if progress else 1
     if not isinstance(chunks, int | np.integer) or chunks < 1:
         raise ValueError(f"chunks must be a positive integer, got {chunks!r}")
-    chunks = min(int(chunks), K)
-    length = -(-K // chunks)  # ceil
     cost = controller.cost if cost is None else cost
-    times = jnp.arange(chunks * length) * ts
     if states is None:
         states = [controller.init_state(th) for th in thetas]
     elif len(states) != B:
         raise ValueError(f"states must hold one initial state per run ({B}), got {len(states)}")
+    K = check_run(plant, controller, cost, x0s, t_final, runs=B, divergence=divergence)
+    chunks = min(int(chunks), K)
+    length = -(-K // chunks)  # ceil
+    times = jnp.arange(chunks * length) * ts
     state0 = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *states)
     steps = closed_loop_steps(controller, plant, cost, jnp.asarray(plant.params), substeps, rates)
     carry = jax.vmap(lambda s, x: initial_carry(controller, s, x))(
@@ -228,6 +231,7 @@ def simulate_batch(
                 jax.tree_util.tree_map(take, infos), take(bads), np.full(K, per_cycle),
                 substeps=substeps, engine="batch", timing="amortised", meta=meta_i,
                 commands=None if rates is None else take(commands), rate_limits=rates,
+                divergence=divergence,
             )
         )
     return results

@@ -13,6 +13,7 @@ the control the plant receives then moves toward the commanded one by at most
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Mapping
 from typing import Any, Literal
@@ -28,7 +29,7 @@ from asap.compilation import jit
 from asap.controller import Controller
 from asap.cost import Cost
 from asap.simulation.plant import plant_step
-from asap.simulation.result import SimulationResult, build_result
+from asap.simulation.result import Divergence, SimulationResult, build_result
 from asap.system import System
 
 
@@ -63,7 +64,9 @@ def closed_loop_steps(
                 u = apply_rate_limits(actuator, command, step)
                 state_new = controller.with_applied_control(state_new, u)
             x_next, dcost = plant_step(plant, cost, plant_theta, t, x, u, ts, substeps)
-            finite = jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u))
+            finite = (
+                jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u)) & jnp.isfinite(dcost)
+            )
             bad_new = bad | ~finite
             # freeze a diverged run rather than let NaN travel on
             x_next = jnp.where(bad_new, x, x_next)
@@ -130,6 +133,50 @@ def cycles_in(t_final: float, ts: float) -> int:
     return K
 
 
+def machine_memory() -> int | None:
+    """This machine's physical memory in bytes, if the OS says."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_run(
+    plant: System, controller: Controller, cost: Cost, x0, t_final: float,
+    runs: int = 1, divergence: Divergence | None = None,
+) -> int:
+    """Refuse, before any work, a run that cannot give a result: a cost or reference
+    that is not finite where the run starts, a divergence bound that does not fit the
+    plant, or a record too large for this machine's memory. Returns the cycles."""
+    K = cycles_in(t_final, controller.ts)
+    t0 = jnp.asarray(0.0)
+    ref = cost.reference(t0)
+    if ref is not None and not bool(jnp.all(jnp.isfinite(ref))):
+        raise ValueError(f"the cost's reference is not finite at t = 0: {np.asarray(ref)}")
+    starts = np.atleast_2d(np.asarray(x0))
+    values = np.asarray(jax.vmap(cost.running_cost, in_axes=(0, None))(jnp.asarray(starts), t0))
+    if not np.all(np.isfinite(values)):
+        k = int(np.argmin(np.isfinite(values)))
+        raise ValueError(
+            f"the running cost is not finite at the initial state {starts[k]}: {values[k]}"
+        )
+    if divergence is not None:
+        divergence.check(plant.n_states)
+    # what a cycle records, generously: states, inputs, the per-cycle info (a few
+    # scalars, the inputs again, the parameters and a value per regression row)
+    model = controller.system
+    per_cycle = 3 * plant.n_states + 4 * plant.n_inputs + 2 * model.n_params + 32
+    needed = 8 * K * runs * per_cycle
+    memory = machine_memory()
+    if memory is not None and needed > memory // 2:
+        raise ValueError(
+            f"t_final ({t_final:g} s) is {K} samples of {controller.ts:g} s; the record of "
+            f"{runs} run(s) would take {needed / 1e9:.3g} GB, more than half of this "
+            f"machine's {memory / 1e9:.3g} GB: shorten t_final or run it in pieces"
+        )
+    return K
+
+
 def simulate(
     plant: System,
     controller: Controller,
@@ -144,6 +191,7 @@ def simulate(
     progress: bool = False,
     meta: Mapping[str, Any] | None = None,
     rate_limits=None,
+    divergence: Divergence | None = None,
 ) -> SimulationResult:
     """Run ``controller`` in closed loop on ``plant`` from ``x0`` for ``t_final`` seconds.
 
@@ -168,6 +216,10 @@ def simulate(
         is told the actuator's position.
     progress:
         Show a progress bar (loop engine).
+    divergence:
+        Bounds past which the run counts as diverged (:class:`Divergence`: a state
+        norm, a box, a tracking error); a non-finite state or control always counts,
+        and stops the run.
 
     Other Parameters
     ----------------
@@ -196,9 +248,9 @@ def simulate(
         raise ValueError(f"engine must be 'loop' or 'scan', got {engine!r}")
     rates = as_rate_limits(rate_limits, plant)
     cost = controller.cost if cost is None else cost
-    K = cycles_in(t_final, ts)
-    times = jnp.arange(K) * ts
     state0 = controller.init_state(theta)
+    K = check_run(plant, controller, cost, x0, t_final, divergence=divergence)
+    times = jnp.arange(K) * ts
     plant_theta = jnp.asarray(plant.params)
 
     if engine == "scan":
@@ -221,7 +273,7 @@ def simulate(
     return build_result(
         plant, cost, ts, x0, xs, us, dcosts, infos, bads, cycle_times,
         substeps=substeps, engine=engine, timing=timing, meta=meta,
-        commands=None if rates is None else commands, rate_limits=rates,
+        commands=None if rates is None else commands, rate_limits=rates, divergence=divergence,
     )
 
 
@@ -267,7 +319,8 @@ def run_loop(
             u = apply_rate_limits(actuator, command, limit)
             state_new = tell(state_new, u)
         x_next, dcost = step(t, x, u)
-        if not (bool(jnp.all(jnp.isfinite(x_next))) and bool(jnp.all(jnp.isfinite(u)))):
+        finite = bool(jnp.all(jnp.isfinite(x_next))) and bool(jnp.all(jnp.isfinite(u)))
+        if not (finite and bool(jnp.isfinite(dcost))):
             bad = True
             x_next, u, dcost = x, jnp.zeros_like(u), jnp.zeros(())
             command = jnp.zeros_like(command)

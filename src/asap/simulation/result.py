@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,9 +16,86 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap._io import write_atomic
+from asap._validation import as_bounds, as_positive
 from asap.cost import Cost
 from asap.plotting import plot_result
 from asap.system import System
+
+
+class ResultFileError(ValueError):
+    """A file that is not a result written by :meth:`SimulationResult.save`."""
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """When a run counts as diverged, beyond stopping on a non-finite state or control
+    (which always counts, and freezes the run).
+
+    A bound exceeded does not stop the run: the result records ``diverged`` and the
+    first time (``meta["diverged_at"]``) and what was exceeded
+    (``meta["diverged_reason"]``).
+
+    Parameters
+    ----------
+    state_norm:
+        Largest Euclidean norm of the state (of ``states`` if given).
+    state_box:
+        ``(lower, upper)``: a box for every state (scalars or ``(n,)``; ``inf`` for none).
+    tracking_error:
+        Largest Euclidean distance from the cost's reference (over ``states`` if given),
+        e.g. a position error.
+    states:
+        The state indices ``state_norm`` and ``tracking_error`` measure (default all).
+    """
+
+    state_norm: float | None = None
+    state_box: tuple[Any, Any] | None = None
+    tracking_error: float | None = None
+    states: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("state_norm", "tracking_error"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, as_positive(name, value))
+        if self.states is not None:
+            object.__setattr__(self, "states", tuple(int(i) for i in self.states))
+
+    def check(self, n_states: int) -> None:
+        """Refuse state indices or a box that do not fit ``n_states`` states."""
+        if self.states is not None and any(i < 0 or i >= n_states for i in self.states):
+            raise ValueError(
+                f"divergence.states must be state indices in [0, {n_states}), got "
+                f"{self.states}"
+            )
+        if self.state_box is not None:
+            as_bounds("divergence.state_box", self.state_box, n_states)
+
+    def first_violation(
+        self, time: np.ndarray, state: np.ndarray, reference: np.ndarray
+    ) -> tuple[float, str] | None:
+        """``(time, reason)`` of the first sample past a bound, or ``None``."""
+        idx = list(range(state.shape[1])) if self.states is None else list(self.states)
+        over = np.zeros(state.shape[0], dtype=bool)
+        reasons = np.full(state.shape[0], "", dtype=object)
+        checks = []
+        if self.state_norm is not None:
+            checks.append((np.linalg.norm(state[:, idx], axis=1) > self.state_norm,
+                           f"state norm above {self.state_norm:g}"))
+        if self.state_box is not None:
+            lo, hi = as_bounds("divergence.state_box", self.state_box, state.shape[1])
+            checks.append((np.any((state < lo) | (state > hi), axis=1), "state outside its box"))
+        if self.tracking_error is not None:
+            error = np.linalg.norm(state[:, idx] - reference[:, idx], axis=1)
+            checks.append((error > self.tracking_error,
+                           f"tracking error above {self.tracking_error:g}"))
+        for hit, reason in reversed(checks):
+            reasons = np.where(hit, reason, reasons)
+            over |= hit
+        if not np.any(over):
+            return None
+        k = int(np.argmax(over))
+        return float(time[k]), str(reasons[k])
 
 
 def with_suffix_added(path: str | os.PathLike, suffix: str) -> Path:
@@ -28,6 +106,12 @@ def with_suffix_added(path: str | os.PathLike, suffix: str) -> Path:
     """
     path = Path(path)
     return path if path.name.endswith(suffix) else path.with_name(path.name + suffix)
+
+
+RESULT_ARRAYS = (
+    "time", "state", "control", "reference", "running_cost", "cost_to_date", "cycle_time",
+)
+"""The arrays every result file holds."""
 
 
 @dataclass
@@ -59,7 +143,8 @@ class SimulationResult:
 
     @property
     def diverged(self) -> bool:
-        """Whether the run stopped on a non-finite state or control."""
+        """Whether the run stopped on a non-finite state or control, or went past the
+        divergence bound it was given (:class:`Divergence`)."""
         return bool(self.meta.get("diverged", False))
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -86,23 +171,41 @@ class SimulationResult:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> SimulationResult:
-        """Load a result written by :meth:`save`."""
-        with np.load(Path(path), allow_pickle=False) as data:
-            header = json.loads(str(data["header"]))
-            info = {k[6:]: data[k] for k in data.files if k.startswith("info__")}
-            return cls(
-                time=data["time"],
-                state=data["state"],
-                control=data["control"],
-                reference=data["reference"],
-                running_cost=data["running_cost"],
-                cost_to_date=data["cost_to_date"],
-                cycle_time=data["cycle_time"],
-                state_names=tuple(header["state_names"]),
-                input_names=tuple(header["input_names"]),
-                info=info,
-                meta=header["meta"],
-            )
+        """Load a result written by :meth:`save`.
+
+        Raises
+        ------
+        FileNotFoundError
+            If there is no such file.
+        ResultFileError
+            If the file is not a complete result written by :meth:`save` (truncated,
+            empty, another kind of file); the message names the path.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no result file {path}")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if not hasattr(data, "files"):
+                    raise ValueError("a single array, not an archive of a result")
+                missing = [k for k in RESULT_ARRAYS + ("header",) if k not in data.files]
+                if missing:
+                    raise ValueError(f"it holds no {', '.join(missing)}")
+                header = json.loads(str(data["header"]))
+                info = {k[6:]: data[k] for k in data.files if k.startswith("info__")}
+                arrays = {k: data[k] for k in RESULT_ARRAYS}
+                return cls(
+                    **arrays,
+                    state_names=tuple(header["state_names"]),
+                    input_names=tuple(header["input_names"]),
+                    info=info,
+                    meta=header["meta"],
+                )
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile,
+                json.JSONDecodeError) as exc:
+            raise ResultFileError(
+                f"{path} is not a result file written by SimulationResult.save: {exc}"
+            ) from exc
 
     def to_csv(self, path: str | os.PathLike) -> Path:
         """Export time, states, references, controls and costs as CSV (atomically).
@@ -169,6 +272,7 @@ def build_result(
     meta: Mapping[str, Any] | None = None,
     commands=None,
     rate_limits: np.ndarray | None = None,
+    divergence: Divergence | None = None,
 ) -> SimulationResult:
     """Assemble a :class:`SimulationResult` from the arrays of one run.
 
@@ -194,6 +298,8 @@ def build_result(
         else (slow actuators): kept as ``info["commanded_control"]``.
     rate_limits:
         The actuators' rates, recorded in ``meta`` by input name.
+    divergence:
+        The bounds past which the run counts as diverged (:class:`Divergence`).
     """
     xs = np.asarray(states)
     K = xs.shape[0]
@@ -209,7 +315,15 @@ def build_result(
     if commands is not None:
         info["commanded_control"] = np.asarray(commands)
     stopped = np.asarray(stopped)
-    diverged = bool(stopped.any())
+    stopped_at = float(all_times[1 + int(np.argmax(stopped))]) if stopped.any() else None
+    violation = None if divergence is None else divergence.first_violation(
+        all_times, states_all, ref
+    )
+    diverged_at, reason = None, None
+    if stopped_at is not None:
+        diverged_at, reason = stopped_at, "non-finite state or control"
+    if violation is not None and (diverged_at is None or violation[0] < diverged_at):
+        diverged_at, reason = violation
     meta_all = {
         "plant": plant.name,
         "ts": ts,
@@ -217,8 +331,10 @@ def build_result(
         "substeps": int(substeps),
         "engine": engine,
         "timing": timing,
-        "diverged": diverged,
-        "diverged_at": float(all_times[1 + int(np.argmax(stopped))]) if diverged else None,
+        "diverged": diverged_at is not None,
+        "diverged_at": diverged_at,
+        "diverged_reason": reason,
+        "stopped_non_finite": stopped_at is not None,
         "plant_params": dict(zip(plant.param_names, map(float, plant.params), strict=True)),
     }
     if rate_limits is not None:
