@@ -168,7 +168,10 @@ def test_rls_with_noise_stays_within_its_predicted_spread(kind):
 def test_plain_rls_with_forgetting_matches_textbook_and_padasip():
     lam, p0, p = 0.98, 100.0, 3
     theta_star, phi, z = random_regression(p=p, n=300, noise=0.05, seed=7)
-    states = run_rls(DiscreteRLS(p, p0=p0, forgetting=lam, normaliser=1.0), np.zeros(p), z, phi)
+    # the textbook recursion has no anti-windup
+    rls = DiscreteRLS(p, p0=p0, forgetting=lam, normaliser=1.0, anti_windup=False)
+    states = run_rls(rls, np.zeros(p), z, phi)
+    assert int(states.resets[-1]) == 0
     ours = np.asarray(states.theta)
 
     # textbook exponentially weighted RLS (e.g. Ljung, Astrom & Wittenmark)
@@ -213,7 +216,8 @@ def test_continuous_rls_integrates_12_13_exactly(beta):
     phi, z = rng.standard_normal(p), 1.7
     theta0, a = rng.standard_normal(p), rng.standard_normal((p, p))
     p0 = a @ a.T + 0.5 * np.eye(p)
-    rls = ContinuousRLS(p, ts, p0=p0, forgetting_rate=beta)
+    # the formula alone: P may grow past p0 in the unexcited directions here
+    rls = ContinuousRLS(p, ts, p0=p0, forgetting_rate=beta, anti_windup=False)
     new = jax.jit(rls.update)(rls.init(theta0), z, phi)
     m2 = (1.0 + phi @ phi) ** 2
 
@@ -242,17 +246,43 @@ def test_covariance_windup_is_bounded_by_caps_and_resets():
     def max_eig(states):
         return np.linalg.eigvalsh(np.asarray(states.P)).max(axis=1)
 
-    free = run_rls(DiscreteRLS(p, p0=10.0, forgetting=lam), np.zeros(p), z, phi)
+    free = run_rls(DiscreteRLS(p, p0=10.0, forgetting=lam, anti_windup=False), np.zeros(p), z,
+                   phi)
+    default = run_rls(DiscreteRLS(p, p0=10.0, forgetting=lam), np.zeros(p), z, phi)
     capped = run_rls(
         DiscreteRLS(p, p0=10.0, forgetting=lam, max_eigenvalue=50.0), np.zeros(p), z, phi
     )
     reset = run_rls(DiscreteRLS(p, p0=10.0, forgetting=lam, reset_trace=100.0), np.zeros(p), z, phi)
     assert max_eig(free)[-1] > 1e6  # the windup being guarded against
+    assert max_eig(default).max() <= 10.0 * (1 + 1e-12)  # never less certain than at start
     assert max_eig(capped).max() <= 50.0 * (1 + 1e-12)
     assert np.trace(np.asarray(reset.P), axis1=1, axis2=2).max() <= 100.0
-    for states in (free, capped, reset):
+    for states in (free, default, capped, reset):
         assert np.all(np.linalg.eigvalsh(np.asarray(states.P)) > 0)
         np.testing.assert_allclose(np.asarray(states.theta[-1]), theta_star, atol=1e-4)
+
+
+@pytest.mark.parametrize("anti_windup", [True, False])
+def test_forgetting_under_one_direction_of_excitation_keeps_p_definite(anti_windup):
+    """Forgetting with the regressor always along (1, 1): P grows by 1 / lam per update
+    in the other direction. It stays symmetric positive definite and bounded by default;
+    with the anti-windup off it is reset to p0 when it loses definiteness, and says so."""
+    rls = DiscreteRLS(2, p0=1e8, forgetting=0.99, anti_windup=anti_windup)
+    n = 4000
+    phi = np.ones((n, 2))
+    z = 3.0 + 0.01 * np.random.default_rng(0).standard_normal(n)
+    states = run_rls(rls, np.zeros(2), z, phi)
+    eig = np.linalg.eigvalsh(np.asarray(states.P))
+    assert np.all(np.isfinite(eig)) and np.all(eig > 0)
+    assert not np.any(np.asarray(states.skipped)), "no update may be frozen out"
+    assert int(states.count[-1]) == n
+    theta = np.asarray(states.theta)
+    assert np.all(np.isfinite(theta)) and np.all(np.abs(theta) < 10.0)
+    np.testing.assert_allclose(theta[-1].sum(), 3.0, atol=0.05)  # what the data inform
+    if anti_windup:
+        assert eig.max() <= 1e8 * (1 + 1e-12) and int(states.resets[-1]) == 0
+    else:
+        assert int(states.resets[-1]) > 0  # reported, not silent
 
 
 def test_projection_and_dead_zone():

@@ -49,6 +49,7 @@ class AdaptiveCycleInfo(NamedTuple):
     prediction_error: jax.Array  # (rows,) a priori regression error eps, NaN if no update
     excitation: jax.Array  # (groups,) smallest eigenvalue of the windowed information
     estimation_skipped: jax.Array  # the sample was rejected as non-finite
+    covariance_resets: jax.Array  # (groups,) times P was reset to P0 so far (RLSState.resets)
 
 
 class AdaptiveSAC(RealtimeMixin):
@@ -128,6 +129,7 @@ class AdaptiveSAC(RealtimeMixin):
             prediction_error=est.eps,
             excitation=self.estimator.excitation(est),
             estimation_skipped=est.skipped,
+            covariance_resets=est.rls.resets,
         )
         return AdaptiveState(cstate, est, state.adapt), u, full
 

@@ -39,8 +39,8 @@ class OnlineState(NamedTuple):
     rls:
         The estimator groups (one per row, or one when ``joint``) stacked into one
         :class:`RLSState` with a leading group axis: ``theta`` ``(G, p)``, ``P``
-        ``(G, p, p)``, ``eps`` ``(G, q)``, ``skipped`` and ``count`` ``(G,)``, where ``p``
-        is the largest group's size; smaller groups are padded (see
+        ``(G, p, p)``, ``eps`` ``(G, q)``, ``skipped``, ``count`` and ``resets``
+        ``(G,)``, where ``p`` is the largest group's size; smaller groups are padded (see
         :meth:`OnlineEstimator.group_estimates` and :meth:`OnlineEstimator.covariances`
         for the unpadded values). One ``vmap`` then updates every group.
     filters:
@@ -217,6 +217,7 @@ class OnlineEstimator:
             eps=jnp.zeros((n_groups, q)),
             skipped=jnp.zeros(n_groups, dtype=bool),
             count=jnp.zeros(n_groups, dtype=jnp.int64),
+            resets=jnp.zeros(n_groups, dtype=jnp.int64),
         )
         info = jnp.zeros((n_groups, width, width))
         nan = jnp.full(lp.n_rows, jnp.nan, dtype=jnp.float64)
@@ -247,7 +248,7 @@ class OnlineEstimator:
         m = self._normalising_signals(phig)  # (G, q)
         lower, upper = self._group_bounds
         old = state.rls
-        theta, P, eps_g, ok = jax.vmap(self.rls.update_arrays)(
+        theta, P, eps_g, ok, reset = jax.vmap(self.rls.update_arrays)(
             old.theta, old.P, zg, phig, m, jnp.asarray(self._group_p0), jnp.asarray(lower),
             jnp.asarray(upper), active,
         )
@@ -260,6 +261,7 @@ class OnlineEstimator:
             eps=jnp.where(ok[:, None], eps_g, jnp.where(valid, jnp.nan, old.eps)),
             skipped=jnp.where(valid, bad, old.skipped),
             count=old.count + ok.astype(old.count.dtype),
+            resets=old.resets + (ok & reset).astype(old.resets.dtype),
         )
         w = float(np.exp(-self.ts / self.excitation_window))
         outer = jnp.sum((phig / m[:, :, None])[:, :, :, None] * phig[:, :, None, :], axis=1)

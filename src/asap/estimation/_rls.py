@@ -59,6 +59,9 @@ class RLSState(NamedTuple):
         finite; ``theta`` and ``P`` then kept their values.
     count:
         Number of updates applied so far.
+    resets:
+        Number of times ``P`` was reset to ``p0``: its trace passed ``reset_trace``, or
+        (with the anti-windup turned off) it stopped being positive definite.
     """
 
     theta: jax.Array
@@ -66,6 +69,7 @@ class RLSState(NamedTuple):
     eps: jax.Array
     skipped: jax.Array
     count: jax.Array
+    resets: jax.Array
 
 
 def default_normaliser(phi: jax.Array) -> jax.Array:
@@ -90,6 +94,7 @@ class _RLSBase:
     max_eigenvalue: float | None = None
     min_eigenvalue: float | None = None
     reset_trace: float | None = None
+    anti_windup: bool = True
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -116,6 +121,28 @@ class _RLSBase:
                 "else every update resets the covariance"
             )
         set_(self, "reset_trace", reset)
+        if not isinstance(self.anti_windup, bool | np.bool_):
+            raise TypeError(f"anti_windup must be True or False, got {self.anti_windup!r}")
+
+    def forgets(self) -> bool:
+        """Whether old data are forgotten (a forgetting factor below 1, or a rate)."""
+        return False
+
+    def _default_anti_windup(self) -> None:
+        """With forgetting, ``P`` grows without bound in every direction the data do not
+        excite (by ``1 / lam`` per update), until it is no longer positive definite in
+        floating point. Unless turned off, its eigenvalues are then kept at most
+        ``p0``'s largest: the estimator is never less certain than at the start."""
+        if self.forgets() and self.anti_windup and self.max_eigenvalue is None:
+            top = float(np.linalg.eigvalsh(self.p0)[-1])
+            if self.min_eigenvalue is not None:
+                top = max(top, self.min_eigenvalue)
+            object.__setattr__(self, "max_eigenvalue", top)
+
+    def may_lose_definiteness(self) -> bool:
+        """Whether ``P`` can wind up past what floating point holds (forgetting with
+        no eigenvalue bound): then each update checks it and resets it to ``p0``."""
+        return self.forgets() and self.max_eigenvalue is None
 
     # ------------------------------------------------------------------ public
     def init(self, theta0, n_obs: int = 1) -> RLSState:
@@ -141,6 +168,7 @@ class _RLSBase:
             eps=jnp.zeros(int(n_obs)),
             skipped=jnp.asarray(False),
             count=jnp.asarray(0, dtype=jnp.int64),
+            resets=jnp.asarray(0, dtype=jnp.int64),
         )
 
     def normalising_signal(self, phi: jax.Array) -> jax.Array:
@@ -169,7 +197,7 @@ class _RLSBase:
             )
         m = self.normalising_signal(phi)
         lo, hi = self.bounds
-        theta, P, eps, ok = self.update_arrays(
+        theta, P, eps, ok, reset = self.update_arrays(
             state.theta, state.P, z, phi, m, jnp.asarray(self.p0), jnp.asarray(lo),
             jnp.asarray(hi), jnp.ones(self.n_params, dtype=bool),
         )
@@ -179,10 +207,12 @@ class _RLSBase:
             eps=jnp.where(ok, eps, jnp.nan),
             skipped=~ok,
             count=state.count + ok.astype(state.count.dtype),
+            resets=state.resets + (ok & reset).astype(state.resets.dtype),
         )
 
     def update_arrays(self, theta, P, z, phi, m, p0, lower, upper, active):
-        """The update on plain arrays: ``(theta, P, eps, ok)``, not yet guarded by ``ok``.
+        """The update on plain arrays: ``(theta, P, eps, ok, reset)``, not yet guarded by
+        ``ok``; ``reset`` says that ``P`` was set back to ``p0``.
 
         ``p0``, ``lower`` and ``upper`` are this estimator's (or one group's restriction
         of them); ``active`` ``(p,)`` marks real parameters. Padded entries (``active``
@@ -193,13 +223,13 @@ class _RLSBase:
         weight, lam = self._information(m)
         eps = z - matvec(phi, theta)
         theta, P = _information_update(theta, P, eps, phi, weight, lam, self.dead_zone)
-        P = self._condition(P, p0, active)
+        P, reset = self._condition(P, p0, active)
         lo, hi = self.bounds
         if np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)):
             # Euclidean projection onto the box: the estimate never leaves it
             theta = jnp.clip(theta, lower, upper)
         ok = all_finite(z, phi, m, theta, P) & jnp.all(m > 0)
-        return theta, P, eps, ok
+        return theta, P, eps, ok, reset
 
     def restrict(self, indices) -> _RLSBase:
         """The same configuration on a subset of the parameters (sub-block of ``p0``)."""
@@ -213,12 +243,17 @@ class _RLSBase:
     def _information(self, m: jax.Array) -> tuple[jax.Array, float]:
         raise NotImplementedError
 
-    def _condition(self, P: jax.Array, p0: jax.Array, active: jax.Array) -> jax.Array:
-        """Anti-windup: eigenvalue bounds, then a reset to ``p0`` above ``reset_trace``.
+    def _condition(
+        self, P: jax.Array, p0: jax.Array, active: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """Anti-windup: eigenvalue bounds, then a reset to ``p0`` above ``reset_trace``
+        or, where ``P`` can wind up unbounded, once it is no longer positive definite.
+        Returns ``(P, reset)``.
 
         The eigenvalue clip is a spectral function, so a decoupled padded block cannot
         affect the real one; the trace is taken over the ``active`` entries only.
         """
+        reset = jnp.asarray(False)
         P = 0.5 * (P + P.T)
         if self.max_eigenvalue is not None or self.min_eigenvalue is not None:
             w, v = jnp.linalg.eigh(P)
@@ -231,8 +266,13 @@ class _RLSBase:
             P = 0.5 * (P + P.T)
         if self.reset_trace is not None:
             trace = jnp.sum(jnp.where(active, jnp.diagonal(P), 0.0))
-            P = jnp.where(trace > self.reset_trace, p0, P)
-        return P
+            reset = trace > self.reset_trace
+        if self.may_lose_definiteness():
+            w = jnp.linalg.eigvalsh(P)
+            scale = jnp.max(jnp.abs(w))
+            lost = ~(jnp.all(jnp.isfinite(w)) & (w[0] > 1e-12 * scale) & (scale < 1e150))
+            reset = reset | lost
+        return jnp.where(reset, p0, P), reset
 
 
 def _information_update(theta, P, eps, phi, weight, lam, dead_zone):
@@ -294,6 +334,13 @@ class DiscreteRLS(_RLSBase):
         the estimator alert.
     reset_trace:
         Reset ``P`` to ``p0`` whenever its trace exceeds this (must exceed trace(p0)).
+    anti_windup:
+        With forgetting (``forgetting < 1``) and no ``max_eigenvalue``, keep the
+        eigenvalues of ``P`` at most ``p0``'s largest (default ``True``): without it,
+        ``P`` grows by ``1 / lam`` per update in every direction the data do not excite,
+        until it is no longer positive definite in floating point. Turned off, ``P`` is
+        checked every update and reset to ``p0`` when it has lost definiteness, which
+        ``RLSState.resets`` counts.
     """
 
     _: KW_ONLY
@@ -309,6 +356,10 @@ class DiscreteRLS(_RLSBase):
         if not (0.0 < lam <= 1.0):
             raise ValueError(f"forgetting must be in (0, 1], got {self.forgetting!r}")
         object.__setattr__(self, "forgetting", lam)
+        self._default_anti_windup()
+
+    def forgets(self) -> bool:
+        return self.forgetting < 1.0
 
     def _information(self, m):
         return 1.0 / m, self.forgetting
@@ -332,8 +383,9 @@ class ContinuousRLS(_RLSBase):
         The sample period (s) over which each sample is held.
     forgetting_rate:
         ``beta >= 0`` (1/s), exponential forgetting of old data.
-    p0, normaliser, bounds, dead_zone, max_eigenvalue, min_eigenvalue, reset_trace:
-        As for :class:`DiscreteRLS` (``m`` enters squared here).
+    p0, normaliser, bounds, dead_zone, max_eigenvalue, min_eigenvalue, reset_trace, anti_windup:
+        As for :class:`DiscreteRLS` (``m`` enters squared here; the anti-windup applies
+        with a positive ``forgetting_rate``).
     """
 
     ts: float
@@ -348,6 +400,10 @@ class ContinuousRLS(_RLSBase):
             "forgetting_rate",
             as_positive("forgetting_rate", self.forgetting_rate, allow_zero=True),
         )
+        self._default_anti_windup()
+
+    def forgets(self) -> bool:
+        return self.forgetting_rate > 0.0
 
     def _information(self, m):
         beta, ts = self.forgetting_rate, self.ts
