@@ -18,4 +18,51 @@ def test_glider_options_parse():
     args = build_parser().parse_args(
         ["reproduce", "glider", "--out", "d", "--quick", "--rate-limits", "0.005", "0.02"]
     )
-    assert args.rate_limits == [0.005, 0.02] and args.quick and args.orders == [2]
+    assert args.rate_limits == [0.005, 0.02] and args.quick
+    assert args.orders is None  # each study's default: the paper's second order
+
+
+def test_version_and_python_dash_m(capsys):
+    import subprocess
+    import sys
+
+    import asap
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out.strip() == f"asap {asap.__version__}"
+    ran = subprocess.run([sys.executable, "-m", "asap", "--version"], capture_output=True,
+                         text=True, check=False)
+    assert ran.returncode == 0 and ran.stdout.strip() == f"asap {asap.__version__}"
+
+
+def test_every_subcommand_describes_itself():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, command in sub.choices.items():
+        assert command.description, f"asap {name} has no description"
+    assert "130 interrupted" in parser.epilog
+
+
+def test_options_a_study_does_not_take_are_refused(tmp_path, capsys):
+    assert main(["reproduce", "cart-pendulum", "--out", str(tmp_path), "--seeds", "3"]) == 2
+    assert "--seeds does not apply to the cart-pendulum study" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir()), "nothing may be written before refusing"
+
+
+def test_interrupt_exits_130_and_input_errors_exit_2(monkeypatch, tmp_path, capsys):
+    from asap.studies import registry
+
+    def interrupted(out, **kwargs):
+        raise KeyboardInterrupt
+
+    def unwritable(out, **kwargs):
+        raise PermissionError(f"[Errno 13] Permission denied: '{out}'")
+
+    for run, code, said in ((interrupted, 130, "interrupted"), (unwritable, 2, "denied")):
+        study = registry.STUDIES["cart-pendulum"]
+        monkeypatch.setitem(registry.STUDIES, "cart-pendulum",
+                            registry.Study(study.name, study.summary, run, study.options))
+        assert main(["reproduce", "cart-pendulum", "--out", str(tmp_path)]) == code
+        assert said in capsys.readouterr().err

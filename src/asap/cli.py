@@ -15,6 +15,10 @@ from asap.studies.registry import STUDIES, get_study
 from asap.sweep import run_sweep, summary_text
 from asap.version import __version__
 
+EXIT_OK, EXIT_FAILED_RUNS, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+"""The exit statuses of ``asap``: done; done, but some runs failed; a usage or input
+error (nothing was computed); interrupted (what was finished is kept)."""
+
 
 def _reproduce(args: argparse.Namespace) -> int:
     study = get_study(args.study)
@@ -34,7 +38,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     summary = study.run(args.out, progress=not args.no_progress, **options)
     print(summary["markdown"])
     print(f"results written to {args.out}")
-    return 0
+    return EXIT_OK
 
 
 def _identify(args: argparse.Namespace) -> int:
@@ -43,7 +47,7 @@ def _identify(args: argparse.Namespace) -> int:
     )
     print(json.dumps(report.get("summary", {}), indent=2))
     print(f"results written to {args.out}")
-    return 0
+    return EXIT_OK
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -58,10 +62,10 @@ def _sweep(args: argparse.Namespace) -> int:
         # every batch that came back is saved; the same command resumes from there
         print(f"asap: interrupted; the runs done so far are in {args.out} (the same command "
               "resumes the sweep)", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     print(summary_text(summary, args.out))
     # the epilog's status 1: a script that runs a sweep learns that runs failed
-    return 1 if summary["failed"] else 0
+    return EXIT_FAILED_RUNS if summary["failed"] else EXIT_OK
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -89,7 +93,7 @@ def _bench(args: argparse.Namespace) -> int:
     print(format_report(results))
     if args.json:
         print(f"results written to {args.json}")
-    return 0
+    return EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -194,13 +198,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``asap`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit
+    status (:data:`EXIT_OK`, :data:`EXIT_FAILED_RUNS`, :data:`EXIT_INPUT`,
+    :data:`EXIT_INTERRUPTED`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, TypeError, FileNotFoundError) as exc:
+    except KeyboardInterrupt:
+        print("asap: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (ValueError, TypeError, OSError) as exc:
+        # a user's input (an argument, a file, a folder), refused with what was expected
         print(f"asap: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_INPUT
 
 
 if __name__ == "__main__":  # pragma: no cover
