@@ -64,7 +64,7 @@ def as_symmetric(name: str, value, size: int, *, definite: bool) -> np.ndarray:
         raise ValueError(
             f"{name} must be positive semidefinite; its smallest eigenvalue is {eig.min():.3g}"
         )
-    return 0.5 * (arr + arr.T)
+    return 0.5 * arr + 0.5 * arr.T  # halves first: a sum of two 1e308 entries overflows
 
 
 def as_positive(name: str, value, *, allow_zero: bool = False) -> float:

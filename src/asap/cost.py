@@ -102,8 +102,8 @@ class QuadraticTrackingCost(Cost):
         except (TypeError, ValueError) as exc:
             raise TypeError(f"Q must be a vector or matrix of numbers, got {Q!r}") from exc
         n = Qm.shape[0] if Qm.ndim >= 1 else None
-        if n is None:
-            raise ValueError("Q must be a vector (diagonal) or an (n, n) matrix")
+        if not n:
+            raise ValueError(f"Q must be a vector (diagonal) or an (n, n) matrix, got {Q!r}")
         Qm = as_symmetric("Q", Qm, n, definite=False)
         Pm = as_symmetric("P", P, n, definite=False)
         if not callable(reference):
