@@ -66,3 +66,29 @@ def test_interrupt_exits_130_and_input_errors_exit_2(monkeypatch, tmp_path, caps
                             registry.Study(study.name, study.summary, run, study.options))
         assert main(["reproduce", "cart-pendulum", "--out", str(tmp_path)]) == code
         assert said in capsys.readouterr().err
+
+
+def test_a_rate_limit_for_two_inputs_given_once_is_refused_before_the_study(tmp_path, capsys):
+    import time
+
+    start = time.perf_counter()
+    code = main(["reproduce", "glider", "--out", str(tmp_path / "g"), "--quick",
+                 "--rate-limits", "0.005", "--no-progress"])
+    assert code == 2 and time.perf_counter() - start < 20.0  # nothing was simulated
+    assert "one rate per input ['rp1', 'm0']" in capsys.readouterr().err
+    assert not (tmp_path / "g" / "metrics.json").exists()
+
+
+def test_the_cart_pendulum_runs_the_orders_asked_for(monkeypatch, tmp_path):
+    from asap.studies import cart_pendulum
+
+    asked = {}
+
+    def record(out_dir, *, orders=(1, 2), progress=True):
+        asked["orders"] = tuple(orders)
+        return {"runs": [], "saclib_reference": cart_pendulum.SACLIB, "wall_time_s": 0.0}
+
+    monkeypatch.setattr(cart_pendulum, "run_cart_pendulum_study", record)
+    monkeypatch.setattr(cart_pendulum, "markdown_summary", lambda summary: "table")
+    assert main(["reproduce", "cart-pendulum", "--out", str(tmp_path), "--orders", "1"]) == 0
+    assert asked["orders"] == (1,)
