@@ -64,33 +64,54 @@ class Plan(NamedTuple):
 
     Attributes
     ----------
-    times: ``(N + 1,)`` the horizon grid ``t0 .. t0 + T``.
-    nominal_controls: ``(N, m)`` the nominal control ``u1`` of (2) on each prediction
-        step: actions committed earlier, the default control elsewhere.
-    nominal_states: ``(N + 1, n)`` the predicted trajectory under ``u1``.
-    nominal_cost: the predicted cost (3) under ``u1``.
-    adjoint: ``(N + 1, n)`` rho of (7).
-    second_adjoint: ``(N + 1, n, n)`` Omega of (9) (zeros for first order).
-    schedule: ``(N + 1, m)`` ``u2*(t)`` before saturation, for ``lambda = lambda_max``.
-    saturated_schedule: ``(N + 1, m)`` the schedule clipped to the input bounds.
-    insertion_gradient: ``(N + 1,)`` dJ/dlambda (6) of the saturated schedule.
-    insertion_hessian: ``(N + 1,)`` d2J/dlambda2 (8) of the saturated schedule
-        (zeros for first order).
-    regularised: ``(N + 1,)`` where ``lambda^2/2 Gamma + R`` was not positive definite
-        and was regularised (see :func:`asap.insertion.second_order_action`).
-    application_time: the chosen tau.
-    durations: ``(K,)`` the durations of the backtracking search, longest first; all
-        are simulated (in one batched pass) and the longest that improves is chosen.
-    candidate_values: ``(K, m)`` the saturated action value for each duration.
-    predicted_cost_changes: ``(K,)`` the local model's cost change for each.
-    simulated_cost_changes: ``(K,)`` the simulated cost change for each.
-    accepted: whether some duration improved the simulated cost.
-    duration: the chosen lambda (0 when nothing was accepted).
-    value: the chosen action value (``u1(tau)`` when nothing was accepted).
-    controls: ``(N, m)`` the committed control after this cycle (the nominal with
-        the accepted action written in).
-    applied_control: the control held over ``[t0, t0 + ts]``.
-    predicted_cost_change, simulated_cost_change: of the chosen action (0 if none).
+    times : jax.Array
+        ``(N + 1,)`` the horizon grid ``t0 .. t0 + T``.
+    nominal_controls : jax.Array
+        ``(N, m)`` the nominal control ``u1`` of (2) on each prediction step: actions
+        committed earlier, the default control elsewhere.
+    nominal_states : jax.Array
+        ``(N + 1, n)`` the predicted trajectory under ``u1``.
+    nominal_cost : jax.Array
+        the predicted cost (3) under ``u1``.
+    adjoint : jax.Array
+        ``(N + 1, n)`` rho of (7).
+    second_adjoint : jax.Array
+        ``(N + 1, n, n)`` Omega of (9) (zeros for first order).
+    schedule : jax.Array
+        ``(N + 1, m)`` ``u2*(t)`` before saturation, for ``lambda = lambda_max``.
+    saturated_schedule : jax.Array
+        ``(N + 1, m)`` the schedule clipped to the input bounds.
+    insertion_gradient : jax.Array
+        ``(N + 1,)`` dJ/dlambda (6) of the saturated schedule.
+    insertion_hessian : jax.Array
+        ``(N + 1,)`` d2J/dlambda2 (8) of the saturated schedule (zeros for first order).
+    regularised : jax.Array
+        ``(N + 1,)`` where ``lambda^2/2 Gamma + R`` was not positive definite and was
+        regularised (see :func:`asap.insertion.second_order_action`).
+    application_time : jax.Array
+        the chosen tau.
+    durations : jax.Array
+        ``(K,)`` the durations of the backtracking search, longest first; all are simulated
+        (in one batched pass) and the longest that improves is chosen.
+    candidate_values : jax.Array
+        ``(K, m)`` the saturated action value for each duration.
+    predicted_cost_changes : jax.Array
+        ``(K,)`` the local model's cost change for each.
+    simulated_cost_changes : jax.Array
+        ``(K,)`` the simulated cost change for each.
+    accepted : jax.Array
+        whether some duration improved the simulated cost.
+    duration : jax.Array
+        the chosen lambda (0 when nothing was accepted).
+    value : jax.Array
+        the chosen action value (``u1(tau)`` when nothing was accepted).
+    controls : jax.Array
+        ``(N, m)`` the committed control after this cycle (the nominal with the accepted
+        action written in).
+    applied_control : jax.Array
+        the control held over ``[t0, t0 + ts]``.
+    predicted_cost_change, simulated_cost_change : jax.Array
+        of the chosen action (0 if none).
     """
 
     times: jax.Array

@@ -36,8 +36,8 @@ def rk4_stages(
     the same, in the same order. Compiled, the field is then one copy rather than four:
     XLA compiled the glider's 30-step prediction in 0.18 s rather than 0.66 s, at the
     same speed. Inside a loop that is itself batched (the candidate search) the stage
-    loop costs run time, so it is the prediction's choice, not the default (the README's
-    "Speed").
+    loop costs run time, so it is the prediction's choice, not the default (the
+    documentation's design notes on speed).
     """
     if loop:
         return _stage_loop(field, y, t, dt)

@@ -25,8 +25,9 @@ from asap.studies.settings import FIELDS, StudyConfig
 from asap.studies.spec import StudySpec
 
 DEFAULT_BATCH_SIZE = 16
-"""Runs per batch: enough to amortise a batch's fixed costs on a CPU (see the README's
-measured runs per second) while keeping the loss small when a batch fails."""
+"""Runs per batch: enough to amortise a batch's fixed costs on a CPU (the runs per second
+measured at each batch size are in the documentation's design notes on sweeps) while
+keeping the loss small when a batch fails."""
 
 SWEEP_KEYS = {
     "name": "a string (a description)",
