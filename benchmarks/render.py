@@ -207,7 +207,8 @@ def bench_horizon() -> str:
     return "\n".join([
         table(["horizon", "steps", "median cycle"], body),
         "",
-        f"Fit: {fit['intercept_ms']:.3f} ms + {fit['slope_us_per_step']:.1f} µs per step, "
+        f"Fit: {fit['intercept_ms']:.3f} ms {'+' if fit['slope_us_per_step'] >= 0 else '−'} "
+        f"{abs(fit['slope_us_per_step']):.1f} µs per step, "
         f"largest residual {fit['max_relative_residual'] * 100:.1f} % "
         f"({scaling['system']}, order {scaling['order']}, "
         f"{'adaptive' if scaling['adaptive'] else 'plain'}).",
@@ -247,6 +248,24 @@ def bench_studies() -> str:
     if not body:
         return "*Not measured in the committed run.*"
     return table(["study", "runs", "wall time, fresh process, compiled afresh"], body)
+
+
+def cycle_time() -> str:
+    data = load("cycle_time.json")
+    body = [[f"order {r['order']}", num(bool(r["adaptive"])), ms(r["median_ms"]),
+             ms(r["p95_ms"]), f"{r['compile_s']:.1f} s"] for r in data["cycles"]]
+    overhead = data["overhead"]
+    lines = [
+        table(["cart-pendulum cycle", "adaptive", "median", "p95", "compile"], body),
+        "",
+        "The adaptive loop's overhead, in interleaved pairs on the same samples: "
+        + "; ".join(f"order {k}: {o['overhead'] * 100:+.1f} % (the plain cycle against its "
+                    f"own copy {o['a_a'] * 100:+.1f} %)" for k, o in sorted(overhead.items()))
+        + ".",
+        "",
+        provenance(data["machine"], "`python benchmarks/cycle_time.py`"),
+    ]
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------- the README
@@ -316,6 +335,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,
     "bench-studies": bench_studies,
+    "cycle-time": cycle_time,
 }
 """What each marker name renders."""
 
