@@ -3,6 +3,8 @@
 import importlib
 import json
 import os
+import re
+import shutil
 import xml.etree.ElementTree as ET
 from functools import partial
 from pathlib import Path
@@ -15,10 +17,13 @@ import pytest
 import asap  # noqa: F401  (enables float64)
 from asap import identification as ident
 from asap._io import write_json
+from asap.cli import main
 from asap.integrators import integrate
 
 # the module, not the factory function that asap.models re-exports under its name
 rf = importlib.import_module("asap.models.robotic_fish")
+# the driver's module, whose fit a test replaces (the package exports identify_fish)
+identify_module = importlib.import_module("asap.identification.identify")
 
 DT = 1.0 / 30.0
 # tail-beat wobble of the real runs (std), see the data's README
@@ -340,6 +345,114 @@ def test_unknown_structure(tmp_path):
         ident.identify_fish(tmp_path, structures=("bogus",), out_dir=None, progress=False)
 
 
+@pytest.fixture
+def no_fit(monkeypatch):
+    """A fit that fails loudly: the refusals below must come before it starts."""
+
+    def started(*args, **kwargs):
+        raise AssertionError("the fit started")
+
+    monkeypatch.setattr(identify_module, "fit_structure", started)
+
+
+def _with_value(line, column, value, n=20):
+    """Good rows with ``value`` in ``column`` of ``line`` (both counted from 1)."""
+    rows = _good_rows(n).splitlines(keepends=True)
+    fields = rows[line - 1].split()
+    fields[column - 1] = value
+    rows[line - 1] = " ".join(fields) + "\n"
+    return "".join(rows)
+
+
+@pytest.mark.parametrize(
+    ("line", "column", "value", "message"),
+    [
+        (7, 2, "1e308", "beyond the plausible magnitude 10 m/s"),
+        (3, 3, "-2e12", "beyond the plausible magnitude 10 m/s"),
+        (9, 4, "160", "beyond the plausible magnitude 100 rad/s"),  # degrees per second
+        (12, 4, "inf", "non-finite value 'inf'"),
+        (20, 6, "nan", "non-finite value 'nan'"),
+        (5, 2, "1e400", "non-finite value '1e400'"),  # read as inf
+    ],
+)
+def test_an_absurd_value_is_refused_naming_file_line_and_column(tmp_path, no_fit, line, column,
+                                                                value, message):
+    """Refused when the data are read, before the fit (which met such a value as LAPACK's
+    'SVD did not converge', naming no file)."""
+    root = _one_run(tmp_path, _with_value(line, column, value))
+    name = ("t", "v1", "v2", "omega", "psi", "x", "y")[column - 1]  # the data's README
+    with pytest.raises(ident.FishDataError, match=message) as info:
+        ident.identify_fish(root, out_dir=None, progress=False)
+    path = root / "Amp15Bias20" / "STATES1.txt"
+    assert f"{path}:{line}: column {column} ({name})" in str(info.value)
+
+
+def test_an_absurd_value_on_the_command_line(tmp_path, no_fit, capfd):
+    (tmp_path / "data").mkdir()
+    root = _one_run(tmp_path / "data", _with_value(4, 2, "1e308"))
+    out = tmp_path / "out"
+    assert main(["identify", "fish", "--data", str(root), "--out", str(out),
+                 "--no-progress"]) == 2
+    captured = capfd.readouterr()
+    assert f"{root / 'Amp15Bias20' / 'STATES1.txt'}:4: column 2 (v1)" in captured.err
+    assert "Traceback" not in captured.err and "SVD" not in captured.err + captured.out
+    assert not out.exists()  # nothing made for data that are refused
+
+
+def _read_only_folder(tmp_path):
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        (folder / "probe").touch()
+    except PermissionError:
+        return folder
+    folder.chmod(0o755)
+    pytest.skip("this user writes in read-only folders (the superuser)")
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file", "under /proc", "read-only"])
+def test_an_unusable_output_folder_is_refused_before_the_fit(tmp_path, no_fit, capsys, where):
+    (tmp_path / "data").mkdir()
+    data = _one_run(tmp_path / "data", _good_rows())
+    taken = tmp_path / "results.txt"
+    taken.write_text("keep me")
+    if where == "under /proc" and not Path("/proc/self").is_dir():
+        pytest.skip("no /proc")
+    out = {
+        "a file": taken,
+        "under a file": taken / "fish",
+        "under /proc": Path("/proc/asap-identify-out"),  # not even root makes a folder there
+    }.get(where) or _read_only_folder(tmp_path) / "fish"
+    try:
+        with pytest.raises(ValueError, match=re.escape(repr(str(out)))):
+            ident.identify_fish(data, out_dir=out, progress=False)
+        assert main(["identify", "fish", "--data", str(data), "--out", str(out),
+                     "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert str(out) in err and "Traceback" not in err
+        assert taken.read_text() == "keep me"
+    finally:
+        if where == "read-only":
+            out.parent.chmod(0o755)
+
+
+def test_validation_runs_at_another_sample_step_are_refused_before_the_fit(tmp_path, no_fit):
+    """Neither resampled nor simulated at their own step (either would change what the
+    validation figures mean): refused, with both steps, before the fit."""
+    fit, val = tmp_path / "fit", tmp_path / "validate"
+    fit.mkdir()
+    val.mkdir()
+    _one_run(fit, _good_rows())
+    _one_run(val, _good_rows(dt=0.05))
+    with pytest.raises(ident.FishDataError, match="must be sampled at the fit runs' step") as info:
+        ident.identify_fish(fit, val, out_dir=tmp_path / "out", progress=False)
+    message = str(info.value)
+    assert str(val / "Amp15Bias20" / "STATES1.txt") in message and str(fit) in message
+    assert "every 0.05 s (20 Hz)" in message and "(30 Hz)" in message
+    assert not (tmp_path / "out").exists()
+
+
 # ---------------------------------------------------------------------------- real data
 needs_real_data = pytest.mark.skipif(
     REAL_DATA is None, reason="robotic-fish data not found (ASAP_FISH_DATA)"
@@ -470,3 +583,30 @@ def test_predicts_held_out_real_folders_better_than_simple_references(tmp_path):
     assert model[0] < 1.2 * stage1[0], (model, stage1)
     assert model[0] < 0.5 * oracle[0], (model, oracle)
     assert not np.all(stage1 < 0.5 * constant), (stage1, constant)
+
+
+@pytest.mark.slow
+@needs_real_data
+def test_the_command_line_identifies_the_fish(tmp_path, capsys):
+    """``asap identify fish`` on two real folders (four short runs, at opposite biases,
+    whose held-out predictions stay finite) into a folder it makes: exit 0, the summary
+    printed, every file written."""
+    data = tmp_path / "data"
+    for name in ("Amp15Bias-40", "Amp30Bias20"):
+        shutil.copytree(REAL_DATA / name, data / name)
+    out = tmp_path / "results" / "fish"
+    assert main(["identify", "fish", "--data", str(data), "--out", str(out),
+                 "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert text.endswith(f"results written to {out}\n")
+    summary = json.loads(text[: text.rindex("results written")])
+    report = json.loads((out / "identification.json").read_text())
+    assert set(summary) == set(report["summary"]) and "fit" in summary
+    assert report["data"]["n_runs"] == 4 and report["data"]["n_folders"] == 2
+    assert report["data"]["fit_dir"] == str(data)
+    assert set(report["params"]) == set(rf.LUMPED_NAMES)
+    assert all(np.isfinite(v) for v in report["params"].values())
+    files = {p.name for p in out.iterdir()}
+    assert {"identification.json", "rls.json", "fit_runs.png", "steady_state.png",
+            "rls_convergence.png", "rls_convergence.svg"} <= files
+    assert not [f for f in files if f.startswith(".")]  # no temporary file left

@@ -9,9 +9,10 @@ data's README).
 
 from __future__ import annotations
 
+import math
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,24 @@ FOLDER_PATTERN = re.compile(r"Amp(-?\d+(?:\.\d+)?)Bias(-?\d+(?:\.\d+)?)")
 STATES_PATTERN = re.compile(r"STATES(\d+)\.txt")
 #: The fitted channels, in the order of the velocity columns.
 CHANNELS = ("v1", "v2", "omega")
+#: The columns of a ``STATES<k>.txt`` file.
+STATES_COLUMNS = ("t", "v1", "v2", "omega", "psi", "x", "y")
+#: The columns of a ``control*.txt`` file.
+CONTROL_COLUMNS = ("t", "amplitude", "bias")
+#: The unit of each column, for the messages.
+UNITS = {"t": "s", "v1": "m/s", "v2": "m/s", "omega": "rad/s", "psi": "rad", "x": "m",
+         "y": "m", "amplitude": "deg", "bias": "deg"}
+PLAUSIBLE_MAGNITUDE = {"t": 1e6, "v1": 10.0, "v2": 10.0, "omega": 100.0, "psi": 1e4,
+                       "x": 1e4, "y": 1e4}
+"""Largest magnitude accepted in each column of a ``STATES`` file, in its unit.
+
+Each is far beyond a swimming robot's run (the real runs reach 0.26 m/s, 2.8 rad/s,
+5.7 rad of yaw, 1.2 m and 12 s): 10 m/s, 100 rad/s (16 turns a second), 1e4 rad of
+unwrapped yaw (1600 turns), 10 km and 1e6 s (11 days). A value beyond it is an export
+or unit error (the yaw rate in degrees per second, speeds in mm/s), or a corrupted
+number such as ``1e308``, which the fit would otherwise meet as an overflow deep in its
+least squares. The bounds also keep every square and sum of the fit well inside
+float64's range."""
 #: Fewest samples a run file may hold.
 MIN_SAMPLES = 10
 
@@ -66,8 +85,14 @@ class FishRun:
         return np.asarray(virtual_inputs(np.deg2rad(self.amplitude_deg), np.deg2rad(self.bias_deg)))
 
 
-def _read_table(path: Path, columns: int) -> np.ndarray:
-    """A whitespace-separated numeric table with ``columns`` columns, or a clear error."""
+def _read_table(path: Path, columns: Sequence[str],
+                limits: Mapping[str, float] | None = None) -> np.ndarray:
+    """A whitespace-separated numeric table with the named ``columns``, or a clear error.
+
+    Every value must be finite and, for a column in ``limits``, at most its limit in
+    magnitude; a refusal names the file, the line and the column.
+    """
+    limits = limits or {}
     rows = []
     try:
         text = path.read_text()
@@ -77,16 +102,32 @@ def _read_table(path: Path, columns: int) -> np.ndarray:
         if not line.strip():
             continue
         fields = line.split()
-        if len(fields) != columns:
+        if len(fields) != len(columns):
             raise FishDataError(
-                f"{path}:{lineno}: expected {columns} columns, got {len(fields)}: {line!r}"
+                f"{path}:{lineno}: expected {len(columns)} columns ({' '.join(columns)}), "
+                f"got {len(fields)}: {line!r}"
             )
-        try:
-            row = [float(f) for f in fields]
-        except ValueError as exc:
-            raise FishDataError(f"{path}:{lineno}: not a number in {line!r}") from exc
-        if not all(np.isfinite(row)):
-            raise FishDataError(f"{path}:{lineno}: non-finite value in {line!r}")
+        row = []
+        for col, (name, field) in enumerate(zip(columns, fields, strict=True), start=1):
+            try:
+                value = float(field)
+            except ValueError as exc:
+                raise FishDataError(
+                    f"{path}:{lineno}: column {col} ({name}): not a number: {field!r}"
+                ) from exc
+            if not math.isfinite(value):
+                raise FishDataError(
+                    f"{path}:{lineno}: column {col} ({name}): non-finite value {field!r}; "
+                    "every value must be a finite number"
+                )
+            limit = limits.get(name)
+            if limit is not None and abs(value) > limit:
+                raise FishDataError(
+                    f"{path}:{lineno}: column {col} ({name}): {field} is beyond the plausible "
+                    f"magnitude {limit:g} {UNITS[name]} of a swimming run (a unit or "
+                    "export error?)"
+                )
+            row.append(value)
         rows.append(row)
     if not rows:
         raise FishDataError(f"{path} holds no data")
@@ -96,7 +137,7 @@ def _read_table(path: Path, columns: int) -> np.ndarray:
 def _check_controls(folder: Path, amplitude: float, bias: float) -> None:
     """The control files, where present, must command the folder's constant inputs."""
     for path in sorted(folder.glob("control*.txt")):
-        table = _read_table(path, 3)
+        table = _read_table(path, CONTROL_COLUMNS)
         bad = (np.abs(table[:, 1] - amplitude) > 1e-9) | (np.abs(table[:, 2] - bias) > 1e-9)
         if bad.any():
             k = int(np.argmax(bad))
@@ -126,8 +167,10 @@ def load_fish_runs(data_dir: str | os.PathLike) -> list[FishRun]:
         ``data_dir`` does not exist or is not a folder.
     FishDataError
         No run folders, a run folder without ``STATES`` files, a malformed file
-        (column count, non-numeric or non-finite entries, too few samples, time not
-        increasing uniformly), or control files contradicting the folder name.
+        (column count, non-numeric or non-finite entries, a value beyond
+        :data:`PLAUSIBLE_MAGNITUDE`, too few samples, time not increasing uniformly), or
+        control files contradicting the folder name. The message names the file, and
+        for a bad value its line and column.
     """
     root = Path(data_dir)
     if not root.is_dir():
@@ -150,7 +193,7 @@ def load_fish_runs(data_dir: str | os.PathLike) -> list[FishRun]:
         if not files:
             raise FishDataError(f"{folder} holds no STATES<k>.txt run files")
         for path in files:
-            table = _read_table(path, 7)
+            table = _read_table(path, STATES_COLUMNS, PLAUSIBLE_MAGNITUDE)
             if table.shape[0] < MIN_SAMPLES:
                 raise FishDataError(
                     f"{path}: {table.shape[0]} samples, at least {MIN_SAMPLES} needed"

@@ -18,8 +18,14 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from asap._io import write_json
-from asap.identification.fish_data import RunBatch, load_fish_runs, make_batch
+from asap._io import check_output_dir, ensure_output_dir, write_json
+from asap.identification.fish_data import (
+    FishDataError,
+    FishRun,
+    RunBatch,
+    load_fish_runs,
+    make_batch,
+)
 from asap.identification.online_rls import fish_rls_convergence, plot_rls, rls_report
 from asap.identification.output_error import OutputErrorProblem
 from asap.identification.report import plot_identification, run_rows
@@ -158,6 +164,39 @@ def _predict_validation(
         scores[name] = score(val_batch, sims[name])
         scores_lp[name] = score(val_batch, np.asarray(problem.simulate(p, x0_lp)))
     return _Validation(val_batch, sims, scores, scores_lp)
+
+
+def validation_batch(
+    val_runs: Sequence[FishRun],
+    batch: RunBatch,
+    validate_dir: str | os.PathLike,
+    data_dir: str | os.PathLike,
+    cutoff_hz: float,
+) -> RunBatch:
+    """The validation runs batched at the fit runs' sample step ``batch.dt``.
+
+    Runs sampled at another step are refused rather than resampled or simulated at
+    their own step: either would change what the validation figures mean (interpolated
+    values scored instead of measurements, or the model integrated with another step
+    than the one it was fitted with), so that they would no longer compare with the
+    fit's figures. Resampling the runs, if wanted, is the user's explicit choice.
+
+    Raises
+    ------
+    asap.identification.fish_data.FishDataError
+        A validation run whose median step differs from ``batch.dt`` by more than 1 %
+        (the message names the file and both steps).
+    """
+    for run in val_runs:
+        step = float(np.median(np.diff(run.t)))
+        if abs(step - batch.dt) > 0.01 * batch.dt:
+            raise FishDataError(
+                f"{Path(validate_dir) / run.name}: sampled every {step:.6g} s "
+                f"({1.0 / step:.4g} Hz), the fit runs in {data_dir} every {batch.dt:.6g} s "
+                f"({1.0 / batch.dt:.4g} Hz); validation runs must be sampled at the fit "
+                "runs' step (the model is simulated at the sample step): resample them"
+            )
+    return make_batch(val_runs, dt=batch.dt, cutoff_hz=cutoff_hz)
 
 
 def _pooled(scores: SetScores | None) -> dict | None:
@@ -341,10 +380,13 @@ def identify_fish(
         Folder of ``Amp<A>Bias<B>/STATES<k>.txt`` runs to fit (see
         :func:`~asap.identification.fish_data.load_fish_runs`).
     validate_dir:
-        Optional second folder of runs, only predicted with the fitted parameters.
+        Optional second folder of runs, only predicted with the fitted parameters; its
+        runs must be sampled at the fit runs' step (:func:`validation_batch`).
     out_dir:
         Where ``identification.json``, ``rls.json`` and the figures go (``None``: write
-        nothing, and run no RLS).
+        nothing, and run no RLS); made if need be. It is checked, and made, before the
+        fit starts: a path that is a file, or a folder in which no file can be made, is
+        refused at once.
     structures:
         Which of :data:`~asap.identification.structures.STRUCTURES` to fit; the first
         one's parameters are the result's ``params`` (``"paper"``, the study's
@@ -395,11 +437,15 @@ def identify_fish(
     Raises
     ------
     ValueError
-        ``structures`` is empty or names an unknown structure.
+        ``structures`` is empty or names an unknown structure, or ``out_dir`` is not
+        and cannot be made a writable folder (:func:`asap._io.check_output_dir`).
     FileNotFoundError
         A data folder does not exist.
     asap.identification.fish_data.FishDataError
-        A data folder does not have the documented layout.
+        A data folder does not have the documented layout, holds a value that is not
+        finite or not plausible (the message names the file, line and column), or the
+        validation runs are sampled at another step than the fit runs. All of these
+        are raised before the fit starts.
     """
     settings = IdentifySettings(
         structures=tuple(structures), folds=folds, omega_a=omega_a, cutoff_hz=cutoff_hz,
@@ -408,9 +454,16 @@ def identify_fish(
         rls_p0=rls_p0,
     )  # fmt: skip
     log = _Progress(progress)
+    # everything the fit needs is checked before it starts: it takes minutes, and its
+    # results must not be lost to a bad --out or validation folder
+    out = None if out_dir is None else check_output_dir(out_dir, "output folder")
     runs = load_fish_runs(data_dir)
     val_runs = load_fish_runs(validate_dir) if validate_dir is not None else None
     batch = make_batch(runs, cutoff_hz=cutoff_hz)
+    val_batch = (None if val_runs is None
+                 else validation_batch(val_runs, batch, validate_dir, data_dir, cutoff_hz))
+    if out is not None:
+        ensure_output_dir(out, "output folder")
     log(f"{len(runs)} runs in {len(batch.folders)} folders from {data_dir}")
     # the channels' scales of the fit set, for the validation runs too
     scale = batch.measured[batch.mask > 0].std(axis=0)
@@ -418,13 +471,12 @@ def identify_fish(
     fits = _fit_structures(problem, settings, log)
     main = fits[settings.structures[0]]
     val = None
-    if val_runs is not None:
-        val_batch = make_batch(val_runs, dt=batch.dt, cutoff_hz=cutoff_hz)
+    if val_batch is not None:
         val = _predict_validation(fits, val_batch, scale, settings)
         log(f"validation: {format_figures(val.scores[main.structure.name].pooled)}")
     payload = _payload(fits, batch, val, settings, data_dir, validate_dir)
-    if out_dir is not None:
-        _write_report(Path(out_dir), payload, data_dir, main, problem, val, settings, log)
+    if out is not None:
+        _write_report(out, payload, data_dir, main, problem, val, settings, log)
     else:
         payload["wall_time_s"] = time.perf_counter() - log.started
     log(f"done in {payload['wall_time_s']:.1f} s")
