@@ -9,10 +9,17 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import dask
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -32,6 +39,7 @@ from asap.studies.settings import (
 )
 from asap.studies.spec import StudySpec
 from asap.sweep import (
+    SchedulerError,
     SweepConfig,
     SweepConfigError,
     load_sweep_config,
@@ -44,6 +52,11 @@ from asap.sweep import (
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sweep.toml"
 TOY = f"{__name__}:toy"
 UNSTABLE = f"{__name__}:unstable"
+DOOMED = f"{__name__}:doomed"
+KILLER = "ASAP_TEST_SWEEP_KILLER"
+"""Set to a process id: any other process that builds the doomed spec exits at once."""
+IMPORT_ROOT = Path(__file__).resolve().parents[__name__.count(".")]
+"""The folder from which this module imports as ``__name__`` (for a subprocess)."""
 GRID = {"orders": [1], "zetas": [0.5, -0.5], "seeds": 1, "duration": 1.0, "batch_size": 5}
 """9 runs per system (oracle; +-50 %, uniform and seed 0, adaptive and not): two
 batches of 5, the second padded with one copy."""
@@ -100,6 +113,18 @@ unstable_config = toy_config
 def unstable_spec():
     """The toy with ``r' = 1000 r``: every run overflows within its first second."""
     return _spec("unstable", {"a": 2.0, "b": -1000.0})
+
+
+doomed_config = toy_config
+
+
+def doomed_spec():
+    """The toy, but a worker process that builds it (to run a batch) dies on the spot
+    when :data:`KILLER` names another process: a worker killed while it runs a batch."""
+    killer = os.environ.get(KILLER)
+    if killer is not None and killer != str(os.getpid()):
+        os._exit(70)
+    return _spec("doomed", {"a": 2.0, "b": 0.5})
 
 
 # ---------------------------------------------------------------------- building blocks
@@ -485,3 +510,267 @@ def test_the_command_line_runs_a_sweep(tmp_path, capsys, reference):
     rows = by_id(json.loads((out / "metrics.json").read_text()))
     for rid, row in by_id(reference[1]["runs"]).items():
         assert_rows_match(rows[rid], row)
+
+
+# ---------------------------------------------------------------------- damaged folders
+def run_files(out: Path) -> list[Path]:
+    """The run files of ``out`` (not the atomic writer's temporary dot-files)."""
+    return sorted(p for p in (out / "runs").glob("*.json") if not p.name.startswith("."))
+
+
+def folder_state(out: Path) -> dict[str, bytes]:
+    """Every file of ``out`` with its content (to show that nothing was written)."""
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file()}
+
+
+def write_toy_toml(path: Path, **changes) -> Path:
+    grid = {**GRID, **changes}
+    path.write_text(
+        f'system = "{TOY}"\norders = {grid["orders"]}\nzetas = {grid["zetas"]}\n'
+        f'seeds = {grid["seeds"]}\nduration = {grid["duration"]}\n'
+        f'batch_size = {grid["batch_size"]}\n'
+    )
+    return path
+
+
+DAMAGE = {
+    "toy-sac1-oracle.json": ("cut short", lambda text: text[: len(text) // 2], "not JSON"),
+    "toy-sac1-adaptive-z+0.5-uniform.json": (
+        "random bytes", lambda text: bytes(range(256)) * 4, "not JSON"),
+    "toy-sac1-non-adaptive-z-0.5-seed0.json": (
+        "a JSON list", lambda text: json.dumps([json.loads(text)]), "a JSON list"),
+    "toy-sac1-adaptive-z-0.5-seed0.json": (
+        "no row", lambda text: json.dumps({"settings_id": "x", "rows": []}), "no row"),
+    "toy-sac1-adaptive-z-0.5-uniform.json": (
+        "another run's", lambda text: text.replace("z-0.5-uniform", "z-0.5-seed0"),
+        "it holds the run 'toy-sac1-adaptive-z-0.5-seed0'"),
+}
+"""Run files of the reference damaged in five ways: (what, damage, the reason given);
+five, the reference's batch size, so that their runs reuse its compiled program."""
+
+
+def test_unreadable_run_files_are_run_again_and_named(tmp_path, monkeypatch, capsys,
+                                                      reference):
+    """A run file that is not its run's record (cut short, garbled, a list, another
+    layout) is not counted done: its run is computed again, the file replaced, and the
+    summary warns, naming the file; the command exits 0."""
+    out = tmp_path / "damaged"
+    shutil.copytree(reference[0], out)
+    for name, (_, damage, _) in DAMAGE.items():
+        path = out / "runs" / name
+        data = damage(path.read_text())
+        (path.write_bytes if isinstance(data, bytes) else path.write_text)(data)
+    seen = count_batches(monkeypatch)
+    cfg = write_toy_toml(tmp_path / "toy.toml")
+    assert main(["sweep", str(cfg), "--out", str(out), "--workers", "0", "--no-progress",
+                 "--no-cache"]) == 0
+    text = capsys.readouterr().out
+    assert sorted(rid for batch in seen for rid in batch) == sorted(
+        name.removesuffix(".json") for name in DAMAGE)
+    assert "warning: 5 run files could not be read" in text
+    status = json.loads((out / "sweep.json").read_text())
+    assert status["computed"] == 5 and status["skipped"] == 4 and status["complete"]
+    why = {Path(r["file"]).name: r["why"] for r in status["unreadable"]}
+    assert set(why) == set(DAMAGE)
+    for name, (_, _, reason) in DAMAGE.items():
+        assert reason in why[name], (name, why[name])
+        assert f"{out / 'runs' / name}: {why[name]}" in text
+    ref = by_id(reference[1]["runs"])
+    rows = by_id(json.loads((out / "metrics.json").read_text()))
+    assert list(rows) == list(ref)
+    for rid in ref:
+        assert_rows_match(rows[rid], ref[rid])
+        assert json.loads((out / "runs" / f"{rid}.json").read_text())["row"]["run_id"] == rid
+
+
+def test_a_run_file_made_with_other_settings_is_refused_before_anything_is_written(
+        tmp_path, monkeypatch, capsys, reference):
+    """A run file of the grid whose settings differ from the folder's would lose a
+    result if replaced and mix settings if kept: refused, naming it, and the folder is
+    left as it was (even by a larger grid, which would rewrite config.json)."""
+    out = tmp_path / "mixed"
+    shutil.copytree(reference[0], out)
+    path = out / "runs" / "toy-sac1-adaptive-z+0.5-seed0.json"
+    record = json.loads(path.read_text())
+    record["settings_id"] = "0" * 16
+    path.write_text(json.dumps(record))
+    before = folder_state(out)
+    seen = count_batches(monkeypatch)
+    with pytest.raises(SweepConfigError, match=re.escape(str(path)) + ".*other settings"):
+        run_sweep(toy_sweep(seeds=[0, 1]), out, workers=0, progress=False, cache_dir=None)
+    cfg = write_toy_toml(tmp_path / "toy.toml", seeds=2)
+    assert main(["sweep", str(cfg), "--out", str(out), "--workers", "0", "--no-progress",
+                 "--no-cache"]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "Traceback" not in err
+    assert seen == [] and folder_state(out) == before
+
+
+@pytest.mark.parametrize(
+    ("content", "match"),
+    [
+        (b'{"toy": {"settings_id": "ab', "cannot be read as JSON"),
+        (bytes(range(256)), "cannot be read as JSON"),
+        (b"[1, 2]", "a JSON list, not a table of systems"),
+        (b'{"toy": "abc"}', "its entry 'toy' has no settings_id"),
+    ],
+    ids=["cut short", "random bytes", "a list", "a bad entry"],
+)
+def test_a_corrupted_settings_file_is_refused_naming_it(tmp_path, monkeypatch, reference,
+                                                        content, match):
+    out = tmp_path / "settings"
+    shutil.copytree(reference[0], out)
+    (out / "settings.json").write_bytes(content)
+    before = folder_state(out)
+    seen = count_batches(monkeypatch)
+    with pytest.raises(SweepConfigError, match=re.escape(str(out / "settings.json"))) as info:
+        run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+    assert match in str(info.value) and "delete it" in str(info.value)
+    assert seen == [] and folder_state(out) == before
+
+
+def _read_only_folder(tmp_path: Path) -> Path:
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        (folder / "probe").touch()
+    except PermissionError:
+        return folder
+    folder.chmod(0o755)
+    pytest.skip("this user writes in read-only folders (the superuser)")
+
+
+@pytest.mark.parametrize("where", ["read-only folder", "under /proc"])
+def test_an_output_folder_that_cannot_be_written_is_refused(tmp_path, monkeypatch, capsys,
+                                                            where):
+    if where == "under /proc":
+        if not Path("/proc/self").is_dir():
+            pytest.skip("no /proc")
+        out = Path("/proc/asap-sweep-out")  # no folder can be made there, not even by root
+    else:
+        out = _read_only_folder(tmp_path) / "sweep"
+    seen = count_batches(monkeypatch)
+    try:
+        with pytest.raises(SweepConfigError, match=re.escape(repr(str(out)))):
+            run_sweep(toy_sweep(), out, workers=0, progress=False, cache_dir=None)
+        assert main(["sweep", str(EXAMPLE), "--out", str(out), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert str(out) in err and "writable" in err and "Traceback" not in err
+        assert seen == [] and not out.exists()
+    finally:
+        if where != "under /proc":
+            out.parent.chmod(0o755)
+
+
+# ---------------------------------------------------------------------- dying and killing
+def test_an_unreachable_scheduler_is_refused_before_anything_is_written(tmp_path,
+                                                                        monkeypatch, capsys):
+    with socket.socket() as probe:  # a port on which nothing listens
+        probe.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{probe.getsockname()[1]}"
+    out = tmp_path / "never"
+    started = time.monotonic()
+    with pytest.raises(SchedulerError, match=re.escape(repr(address))) as info:
+        run_sweep(toy_sweep(), out, scheduler=address, connect_timeout=0.5, progress=False,
+                  cache_dir=None)
+    assert isinstance(info.value, ConnectionError) and not out.exists()
+    monkeypatch.setattr(execute_module, "SCHEDULER_TIMEOUT_S", 0.5)
+    cfg = write_toy_toml(tmp_path / "toy.toml")
+    for bad in (address, "no-port-here"):
+        assert main(["sweep", str(cfg), "--out", str(out), "--scheduler", bad,
+                     "--no-progress", "--no-cache"]) == 2
+        err = capsys.readouterr().err
+        assert repr(bad) in err and "--scheduler" in err and "Traceback" not in err
+        assert not out.exists()
+    assert time.monotonic() - started < 10  # not Dask's default 30 s per try
+
+
+@pytest.mark.slow
+def test_a_dead_worker_fails_its_batch_and_the_others_complete(tmp_path, monkeypatch,
+                                                                reference):
+    """Two worker processes, one batch per system; the doomed batch kills the worker that
+    runs it, and Dask is told not to retry it on another: its runs are recorded as
+    failed, saying that the worker died, and the toy's batch completes."""
+    monkeypatch.setenv(KILLER, str(os.getpid()))
+    config = parse_sweep_config({"system": [TOY, DOOMED], **GRID, "batch_size": 9})
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        summary = run_sweep(config, tmp_path / "dead", workers=2, progress=False,
+                            cache_dir=None)
+    assert summary["where"] == "local cluster of 2 worker processes" and summary["complete"]
+    rows = by_id(summary["runs"])
+    doomed = {k: r for k, r in rows.items() if r["system"] == "doomed"}
+    assert len(doomed) == 9 and summary["failed"] == 9 and summary["ok"] == 9
+    for r in doomed.values():
+        assert r["status"] == "failed" and r["rmse_position_m"] is None
+        assert "the worker process running batch doomed-sac1-00000 died" in r["error"]
+    ref = by_id(reference[1]["runs"])
+    for rid in ref:
+        assert rows[rid]["status"] == "ok"
+        assert_rows_match(rows[rid], ref[rid])
+    assert len(run_files(tmp_path / "dead")) == 18
+
+
+@pytest.mark.slow
+def test_a_sweep_killed_mid_way_resumes_with_every_run_once(tmp_path, reference):
+    """SIGKILL (no clean-up at all) once the first run file is written, then the same
+    command again: every run of the grid is there once, none lost, the killed sweep's
+    runs kept."""
+    cfg = write_toy_toml(tmp_path / "toy.toml", batch_size=1)
+    out = tmp_path / "killed"
+    command = ["sweep", str(cfg), "--out", str(out), "--workers", "0", "--no-progress",
+               "--no-cache"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        p for p in (str(IMPORT_ROOT), os.environ.get("PYTHONPATH")) if p)}
+    proc = subprocess.Popen([sys.executable, "-m", "asap", *command], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    try:
+        while not ((out / "runs").is_dir() and run_files(out)):
+            assert proc.poll() is None, proc.communicate()[1].decode()
+            assert time.monotonic() < deadline, "no run file after 120 s"
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    kept = {p.name: p.read_bytes() for p in run_files(out)}
+    assert 1 <= len(kept) <= 9 and not (out / "sweep.json").exists()
+
+    assert main(command) == 0
+    ref = by_id(reference[1]["runs"])
+    assert [p.stem for p in run_files(out)] == sorted(ref)
+    for name, data in kept.items():
+        assert (out / "runs" / name).read_bytes() == data  # not recomputed
+    status = json.loads((out / "sweep.json").read_text())
+    assert status["skipped"] == len(kept) and status["computed"] == 9 - len(kept)
+    assert status["complete"] and status["unreadable"] == []
+    rows = by_id(json.loads((out / "metrics.json").read_text()))
+    assert list(rows) == list(ref)
+    for rid in ref:
+        assert_rows_match(rows[rid], ref[rid])
+
+
+def test_an_interrupted_sweep_exits_130_and_keeps_its_runs(tmp_path, monkeypatch, capsys):
+    """Exit status 130 on Ctrl-C, the runs done so far saved; 0, 1 and 2 are tested
+    above (a complete sweep, failed runs, a bad sweep file or folder)."""
+    original = execute_module.write_run
+    written = []
+
+    def interrupt_after_five(out_dir, row, sid):
+        if len(written) == 5:
+            raise KeyboardInterrupt
+        original(out_dir, row, sid)
+        written.append(row["run_id"])
+
+    monkeypatch.setattr(execute_module, "write_run", interrupt_after_five)
+    cfg = write_toy_toml(tmp_path / "toy.toml")
+    out = tmp_path / "interrupted"
+    assert main(["sweep", str(cfg), "--out", str(out), "--workers", "0", "--no-progress",
+                 "--no-cache"]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and str(out) in err and "resumes" in err
+    assert [p.stem for p in run_files(out)] == sorted(written)
+    assert json.loads((out / "sweep.json").read_text())["done"] == 5

@@ -1,10 +1,12 @@
 """Running a sweep: its batches in this process or on a Dask cluster, then the summary.
 
-:func:`run_sweep` plans the sweep, checks and prepares the output folder, finds the runs
-already done, and hands the other batches to a :class:`~distributed.LocalCluster` of
-worker processes (the default), to an existing scheduler (``scheduler=``) or to this
-process alone (``workers=0``). Each batch's runs are written as it comes back; the
-aggregate files are rebuilt at the end, also when the sweep is interrupted.
+:func:`run_sweep` plans the sweep, checks the output folder and finds the runs already
+done there, connects to the scheduler if one is given (within
+:data:`SCHEDULER_TIMEOUT_S`), and only then writes into the folder and hands the batches
+to a :class:`~distributed.LocalCluster` of worker processes (the default), to that
+scheduler or to this process alone (``workers=0``). Each batch's runs are written as it
+comes back; the aggregate files are rebuilt at the end, also when the sweep is
+interrupted.
 """
 
 from __future__ import annotations
@@ -16,13 +18,13 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dask.distributed import Client, LocalCluster, as_completed
+from dask.distributed import Client, KilledWorker, LocalCluster, as_completed
 from tqdm.auto import tqdm
 
 from asap.compilation import DEFAULT_CACHE_DIR
 from asap.provenance import machine_info
 from asap.sweep.batch import BatchTask, failed_rows, make_batches, run_batch
-from asap.sweep.config import SweepConfig, load_sweep_config
+from asap.sweep.config import SweepConfig, SweepConfigError, load_sweep_config
 from asap.sweep.grid import SweepPlan, plan_sweep
 from asap.sweep.store import (
     check_output_folder,
@@ -32,7 +34,43 @@ from asap.sweep.store import (
     write_aggregate,
     write_config,
     write_run,
+    write_settings,
 )
+
+SCHEDULER_TIMEOUT_S = 10.0
+"""Seconds allowed to connect to the scheduler given by ``scheduler=`` (``--scheduler``).
+
+A scheduler that is up answers within a second, even across a network; ten seconds
+leave room for a slow link or one still starting, and tell of a wrong address in
+seconds rather than after Dask's default half minute."""
+
+
+class SchedulerError(SweepConfigError, ConnectionError):
+    """The Dask scheduler given by ``scheduler=`` cannot be used (no answer in time, a bad
+    address, or not a Dask scheduler); the message names its address.
+
+    A :class:`ConnectionError`, and a :class:`~asap.sweep.config.SweepConfigError` (so a
+    ``ValueError``) like every refusal of :func:`run_sweep` before anything is written:
+    the command line exits with status 2."""
+
+
+def connect_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT_S) -> Client:
+    """A client of the Dask scheduler at ``address``, connected within ``timeout`` s.
+
+    Raises
+    ------
+    SchedulerError
+        If the scheduler does not answer in time, the address is not one, or what answers
+        is not a Dask scheduler (the message names the address and the cause).
+    """
+    try:
+        return Client(address, timeout=timeout)
+    except Exception as exc:  # noqa: BLE001 - OSError, ValueError, garbage from a non-Dask port
+        raise SchedulerError(
+            f"cannot use the Dask scheduler {address!r} (--scheduler): "
+            f"{type(exc).__name__}: {exc}; is it running, and is the address that of a Dask "
+            "scheduler (tcp://host:8786)?"
+        ) from exc
 
 
 def default_workers(batches: int) -> int:
@@ -62,7 +100,12 @@ def _on_cluster(client: Client, tasks: Sequence[BatchTask]) -> Iterator[tuple[Ba
             task = futures[future]
             try:
                 yield task, future.result()
-            except Exception as exc:  # noqa: BLE001 - incl. KilledWorker: the batch failed
+            except KilledWorker as exc:
+                yield task, RuntimeError(
+                    f"the worker process running batch {task.batch_id} died (killed, out of "
+                    f"memory or crashed): {exc}"
+                )
+            except Exception as exc:  # noqa: BLE001 - the batch failed
                 yield task, exc
     finally:
         # interrupted: do not leave batches running on a cluster that outlives us
@@ -83,8 +126,14 @@ def run_sweep(
     client: Client | None = None,
     processes: bool = True,
     command: str | None = None,
+    connect_timeout: float | None = None,
 ) -> dict[str, Any]:
     """Run the sweep ``sweep`` into the folder ``out_dir``, skipping the runs done there.
+
+    Everything that can refuse the sweep is checked before anything is written into
+    ``out_dir``: the sweep file, the arguments, the folder (a writable folder, or one
+    that can be made), its ``settings.json`` and run files, and the scheduler (connected
+    to within ``connect_timeout``).
 
     Parameters
     ----------
@@ -92,12 +141,15 @@ def run_sweep(
         A :class:`~asap.sweep.config.SweepConfig`, or the path of a sweep file (TOML).
     out_dir:
         The output folder, made if need be; a folder of the same sweep (or of a smaller
-        grid with the same settings) resumes it.
+        grid with the same settings) resumes it. A run file there that cannot be read as
+        its run's record is not counted done: the run is computed again, its file
+        replaced, and the summary's ``unreadable`` names it.
     workers:
         Worker processes of the local Dask cluster (default :func:`default_workers`);
         ``0`` runs every batch in this process, without Dask.
     scheduler:
-        Address of a running Dask scheduler (``tcp://host:8786``) to use instead.
+        Address of a running Dask scheduler (``tcp://host:8786``) to use instead. It is
+        connected to only if there is something to run.
     progress:
         A progress bar over the runs.
     retry_failed:
@@ -111,6 +163,9 @@ def run_sweep(
         process, light, for tests).
     command:
         The command line, recorded in ``sweep.json``.
+    connect_timeout:
+        Seconds allowed to connect to ``scheduler`` (default
+        :data:`SCHEDULER_TIMEOUT_S`).
 
     Returns
     -------
@@ -118,14 +173,18 @@ def run_sweep(
         ``runs`` (the rows of ``metrics.json``), and what ``sweep.json`` holds: of the
         grid's runs, ``total``, ``done``, ``ok``, ``failed`` (with ``failed_runs``, their
         ids and errors), ``computed`` (simulated by this call), ``skipped`` (found
-        done) and ``complete``; ``earlier_runs`` (runs of earlier grids in the folder,
-        kept in ``metrics.json``) and ``left_out`` (run files that are not, and why);
-        ``wall_s``, ``runs_per_s`` and ``batches`` (timing per batch).
+        done) and ``complete``; ``unreadable`` (run files of the grid that could not be
+        read, whose runs were computed again: ``file`` and ``why``); ``earlier_runs``
+        (runs of earlier grids in the folder, kept in ``metrics.json``) and
+        ``left_out`` (run files that are not, and why); ``wall_s``, ``runs_per_s`` and
+        ``batches`` (timing per batch).
 
     Raises
     ------
     SweepConfigError
-        If the sweep file or the output folder is not usable (before any run starts).
+        If the sweep file, the output folder, its ``settings.json`` or one of its run
+        files (made with other settings) is not usable; :class:`SchedulerError` if the
+        scheduler cannot be reached. Nothing has been written then.
     """
     start = time.perf_counter()
     out = check_output_folder(out_dir)
@@ -137,41 +196,48 @@ def run_sweep(
     if scheduler is not None and client is not None:
         raise ValueError("give scheduler or client, not both")
     plan = plan_sweep(sweep)
-    out.mkdir(parents=True, exist_ok=True)
-    check_settings(out, plan)
-    write_config(out, plan)
-    done = load_done(out, plan, retry_failed=retry_failed)
+    new_settings = check_settings(out, plan)
+    done, unreadable = load_done(out, plan, retry_failed=retry_failed)
     skipped = len(done)
     pending = [r for r in plan.runs if r.run_id not in done]
     cache = None if cache_dir is None else str(cache_dir)
     tasks = make_batches(plan, pending, sweep.batch_size, cache)
     n_workers = default_workers(len(tasks)) if workers is None else workers
 
-    bar = None
-    if progress:
-        bar = tqdm(total=len(plan.runs), initial=skipped, desc="sweep", unit="run",
-                   dynamic_ncols=True)
-    timings: list[dict] = []
-    computed = 0
     own: list = []  # cluster objects this call started and must close
     where = "this process" if tasks else "nothing to run"
+    if tasks and client is None and scheduler is not None:
+        # before anything is written: a wrong address leaves the folder as it was
+        client = connect_scheduler(
+            scheduler, SCHEDULER_TIMEOUT_S if connect_timeout is None else connect_timeout)
+        own.append(client)
+        where = f"scheduler {scheduler}"
+
+    bar = None
+    timings: list[dict] = []
+    computed = 0
+    prepared = False  # the aggregate is written only into a folder this call prepared
     try:
+        out.mkdir(parents=True, exist_ok=True)
+        if new_settings is not None:
+            write_settings(out, new_settings)
+        write_config(out, plan)
+        prepared = True
+        if progress:
+            bar = tqdm(total=len(plan.runs), initial=skipped, desc="sweep", unit="run",
+                       dynamic_ncols=True)
         if tasks:
-            if client is None and (scheduler is not None or n_workers > 0):
-                if scheduler is not None:
-                    client = Client(scheduler)
-                    where = f"scheduler {scheduler}"
-                else:
-                    cluster = LocalCluster(
-                        n_workers=n_workers, threads_per_worker=1, processes=processes,
-                        dashboard_address=None, silence_logs=40,  # logging.ERROR
-                    )
-                    own.append(cluster)
-                    client = Client(cluster)
-                    where = f"local cluster of {n_workers} worker " + (
-                        "processes" if processes else "threads")
+            if client is None and n_workers > 0:
+                cluster = LocalCluster(
+                    n_workers=n_workers, threads_per_worker=1, processes=processes,
+                    dashboard_address=None, silence_logs=40,  # logging.ERROR
+                )
+                own.append(cluster)
+                client = Client(cluster)
                 own.insert(0, client)
-            elif client is not None:
+                where = f"local cluster of {n_workers} worker " + (
+                    "processes" if processes else "threads")
+            elif client is not None and not own:
                 address = getattr(getattr(client, "scheduler", None), "address", None)
                 where = f"the client's cluster {address}"
             stream = _in_process(tasks) if client is None else _on_cluster(client, tasks)
@@ -204,13 +270,15 @@ def run_sweep(
             except Exception:  # noqa: BLE001 - closing must not hide the real error
                 pass
         # also when interrupted: the aggregate holds every run done so far
-        summary = _aggregate(out, plan, done, skipped, computed, timings, start, where,
-                             command)
+        if prepared:
+            summary = _aggregate(out, plan, done, skipped, computed, timings, start, where,
+                                 command, unreadable)
     return summary
 
 
 def _aggregate(out: Path, plan: SweepPlan, done: dict[str, dict], skipped: int, computed: int,
-               timings: list[dict], start: float, where: str, command: str | None) -> dict:
+               timings: list[dict], start: float, where: str, command: str | None,
+               unreadable: list[dict]) -> dict:
     """Write ``metrics.json``, ``metrics.csv`` and ``sweep.json`` from the done runs
     and the runs of earlier grids in ``out``."""
     rows = [done[r.run_id] for r in plan.runs if r.run_id in done]
@@ -234,6 +302,7 @@ def _aggregate(out: Path, plan: SweepPlan, done: dict[str, dict], skipped: int, 
         "wall_s": wall,
         "runs_per_s": computed / wall if computed and wall > 0 else None,
         "failed_runs": [{"run_id": r["run_id"], "error": r.get("error")} for r in failed],
+        "unreadable": unreadable,
         "earlier_runs": len(kept),
         "left_out": left_out,
         "batches": timings,
@@ -267,6 +336,13 @@ def summary_text(summary: Mapping[str, Any], out: str | os.PathLike) -> str:
     if summary["failed"]:
         lines.append(f"{summary['failed']} of {summary['total']} runs failed (sweep.json "
                      "lists them; --retry-failed runs them again)")
+    unreadable = summary.get("unreadable", [])
+    if unreadable:
+        lines.append(f"warning: {len(unreadable)} run files could not be read as run records; "
+                     "their runs were computed again and the files replaced:")
+        lines += [f"  {r['file']}: {r['why']}" for r in unreadable[:10]]
+        if len(unreadable) > 10:
+            lines.append(f"  ... and {len(unreadable) - 10} more (sweep.json)")
     if summary["earlier_runs"]:
         lines.append(f"metrics.json also holds {summary['earlier_runs']} runs of earlier "
                      "grids in this folder, made with the same settings")

@@ -2,15 +2,19 @@
 
 Each run is a file, ``DIR/runs/<run_id>.json`` (:func:`write_run`), written atomically
 as its batch comes back: a sweep started again in the same folder skips every run that
-has its file (:func:`load_done`). ``DIR/settings.json`` records, per system, the
+has its file (:func:`load_done`). A run file that cannot be read as a run record (cut
+short, garbled, hand edited) is not counted done: its run is computed again, replacing
+it, and the summary names it. ``DIR/settings.json`` records, per system, the
 fingerprint of the settings its runs were made with (:func:`check_settings`): a sweep
 with other settings is refused in that folder rather than mixing or overwriting
-results. ``DIR/config.json`` and ``DIR/sweep.toml`` say what the last sweep ran
-(:func:`write_config`); ``metrics.json``, ``metrics.csv`` (in the studies' format) and
-``sweep.json`` (the last sweep's status) are rebuilt from the run files
-(:func:`write_aggregate`): the runs of the sweep's grid, then those of earlier grids
-made with the same settings (:func:`earlier_runs`), so that a smaller grid run in the
-folder does not hide the runs of a larger one.
+results, and so is a run file of the grid made with other settings than the folder's.
+All of this is read and checked before the sweep writes anything. ``DIR/config.json``
+and ``DIR/sweep.toml`` say what the last sweep ran (:func:`write_config`);
+``metrics.json``, ``metrics.csv`` (in the studies' format) and ``sweep.json`` (the last
+sweep's status) are rebuilt from the run files (:func:`write_aggregate`): the runs of
+the sweep's grid, then those of earlier grids made with the same settings
+(:func:`earlier_runs`), so that a smaller grid run in the folder does not hide the runs
+of a larger one.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from asap._io import write_json, write_text
+from asap._io import check_output_dir, write_json, write_text
 from asap.studies.report import write_csv
 from asap.sweep.config import SweepConfigError
 from asap.sweep.grid import SweepPlan
@@ -32,50 +36,75 @@ def run_path(out: str | os.PathLike, rid: str) -> Path:
 
 
 def check_output_folder(out: str | os.PathLike) -> Path:
-    """``out`` as a path, if it is a folder or can be made one.
+    """``out`` as a path, if it is a writable folder or can be made one; makes nothing.
 
     Raises
     ------
     SweepConfigError
-        If ``out`` or the nearest of its parents that exists is not a folder (the message
-        names it).
+        If ``out`` or the nearest of its parents that exists is not a folder, or no file
+        can be made in it (the message names it; :func:`asap._io.check_output_dir`).
     """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SweepConfigError(
-            f"output folder {str(out)!r} exists and is not a folder (give a new folder "
-            "or the folder of a sweep to resume)"
-        )
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise SweepConfigError(
-                    f"output folder {str(out)!r} cannot be made: {str(parent)!r} is not a "
-                    "folder"
-                )
-            break
-    return out
+    try:
+        return check_output_dir(out, "output folder")
+    except ValueError as exc:
+        raise SweepConfigError(f"{exc} (give a new folder or the folder of a sweep to "
+                               "resume)") from exc
+
+
+SETTINGS_HELP = (
+    "it records, per system, the fingerprint of the settings the runs in this folder were "
+    "made with; restore it, or delete it to have it written again from this sweep's "
+    "settings (run files made with other settings are then refused one by one)"
+)
+"""What ``settings.json`` is for, and what to do when it cannot be read."""
 
 
 def _read_settings(out: Path) -> dict[str, Any]:
+    """The content of ``out/settings.json`` (``{}`` if there is none), checked.
+
+    Raises
+    ------
+    SweepConfigError
+        If the file cannot be read, is not JSON, or is not a table of systems each with
+        a ``settings_id`` string (the message names the file).
+    """
     path = out / "settings.json"
     if not path.is_file():
         return {}
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise SweepConfigError(f"{path} is not valid JSON ({exc}); it records the "
-                               "settings of the runs in this folder") from exc
+        stored = json.loads(path.read_bytes())
+    except (OSError, ValueError) as exc:  # ValueError: also bytes that are not UTF-8
+        message = f"{path} cannot be read as JSON ({exc}); {SETTINGS_HELP}"
+        raise SweepConfigError(message) from exc
+    bad = None
+    if not isinstance(stored, dict):
+        bad = f"a JSON {type(stored).__name__}, not a table of systems"
+    else:
+        for name, entry in stored.items():
+            if not (isinstance(entry, dict) and isinstance(entry.get("settings_id"), str)):
+                bad = f"its entry {name!r} has no settings_id"
+                break
+    if bad:
+        raise SweepConfigError(f"{path} is not a sweep's settings record ({bad}); "
+                               f"{SETTINGS_HELP}")
+    return stored
 
 
-def check_settings(out: Path, plan: SweepPlan) -> None:
-    """Refuse a folder whose runs were made with other settings; record new systems.
+def check_settings(out: Path, plan: SweepPlan) -> dict[str, Any] | None:
+    """Refuse a folder whose runs were made with other settings; writes nothing.
+
+    Returns
+    -------
+    dict or None
+        The content ``settings.json`` must have for this sweep (the folder's, with the
+        plan's new systems added: :func:`write_settings`), or ``None`` if it has it.
 
     Raises
     ------
     SweepConfigError
         If ``out`` holds runs of one of the plan's systems made with other settings
-        (the message lists the settings that differ).
+        (the message lists the settings that differ), or ``settings.json`` cannot be
+        read.
     """
     stored = _read_settings(out)
     changed = False
@@ -88,6 +117,7 @@ def check_settings(out: Path, plan: SweepPlan) -> None:
             continue
         if old.get("settings_id") != plan.settings_ids[ref]:
             before = old.get("settings", {})
+            before = before if isinstance(before, dict) else {}
             diff = [
                 f"{k}: {before.get(k)!r} -> {settings.get(k)!r}"
                 for k in sorted(set(before) | set(settings))
@@ -98,11 +128,45 @@ def check_settings(out: Path, plan: SweepPlan) -> None:
                 f"({'; '.join(diff) or 'a different fingerprint'}); a resumed sweep must "
                 "have the same settings (only the grid may grow): use another --out"
             )
-    if changed:
-        write_json(out / "settings.json", stored)
+    return stored if changed else None
 
 
-def load_done(out: Path, plan: SweepPlan, *, retry_failed: bool = False) -> dict[str, dict]:
+def write_settings(out: Path, stored: dict[str, Any]) -> None:
+    """Write ``settings.json`` (what :func:`check_settings` returned)."""
+    write_json(out / "settings.json", stored)
+
+
+def read_run_record(path: Path) -> tuple[dict[str, Any], str]:
+    """The row and the settings fingerprint of the run file ``path``.
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be read, is not JSON, or is not a run record: a table with a
+        ``settings_id`` string and a ``row`` table whose ``run_id``, ``system`` and
+        ``status`` are strings (the message says what is wrong, not which file).
+    """
+    try:
+        record = json.loads(path.read_bytes())
+    except OSError as exc:
+        raise ValueError(f"cannot be read: {exc.strerror or exc}") from exc
+    except ValueError as exc:  # also bytes that are not UTF-8
+        raise ValueError(f"not JSON: {exc}") from exc
+    if not isinstance(record, dict):
+        raise ValueError(f"a JSON {type(record).__name__}, not a run record")
+    row, sid = record.get("row"), record.get("settings_id")
+    if not isinstance(sid, str):
+        raise ValueError("no settings_id")
+    if not isinstance(row, dict):
+        raise ValueError("no row")
+    missing = [k for k in ("run_id", "system", "status") if not isinstance(row.get(k), str)]
+    if missing:
+        raise ValueError(f"its row has no {', '.join(missing)}")
+    return row, sid
+
+
+def load_done(out: Path, plan: SweepPlan, *, retry_failed: bool = False
+              ) -> tuple[dict[str, dict], list[dict[str, str]]]:
     """The rows of the runs of the grid that already have a result file, by run id.
 
     Parameters
@@ -114,34 +178,43 @@ def load_done(out: Path, plan: SweepPlan, *, retry_failed: bool = False) -> dict
     retry_failed:
         Leave out the runs recorded as failed (so that they run again).
 
+    Returns
+    -------
+    done: dict
+        The rows of the runs done, by run id.
+    unreadable: list of dict
+        ``file`` and ``why`` of each run file of the grid that is not a run record of its
+        run (cut short, not JSON, another layout, another run's): not done, so its run
+        is computed again and its file replaced.
+
     Raises
     ------
     SweepConfigError
-        If a run's file is not a run record, or was made with other settings.
+        If a run file of the grid was made with other settings than the sweep's (the
+        folder's): replacing it would lose a result, keeping it would mix settings.
     """
-    done = {}
+    done, unreadable = {}, []
     for run in plan.runs:
         path = run_path(out, run.run_id)
         if not path.is_file():
             continue
         try:
-            record = json.loads(path.read_text())
-            row = record["row"]
-            sid = record["settings_id"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            # written atomically, so only a hand edit gets here: do not guess
-            raise SweepConfigError(
-                f"{path} is not a run record ({exc}); delete it to run {run.run_id} again"
-            ) from exc
+            row, sid = read_run_record(path)
+            if row["run_id"] != run.run_id:
+                raise ValueError(f"it holds the run {row['run_id']!r}")
+        except ValueError as exc:
+            unreadable.append({"file": str(path), "why": str(exc)})
+            continue
         if sid != plan.settings_ids[run.system]:
             raise SweepConfigError(
-                f"{path} was made with other settings ({sid}) than this sweep's "
-                f"({plan.settings_ids[run.system]}); use another --out"
+                f"{path} was made with other settings ({sid}) than this sweep's and the "
+                f"folder's ({plan.settings_ids[run.system]}); move it away (or delete it to "
+                "run it again), or use another --out"
             )
         if retry_failed and row.get("status") == "failed":
             continue
         done[run.run_id] = row
-    return done
+    return done, unreadable
 
 
 def write_run(out: Path, row: dict, sid: str) -> None:
@@ -178,12 +251,11 @@ def earlier_runs(out: Path, plan: SweepPlan) -> tuple[list[dict], list[dict]]:
         if path.stem in in_grid:
             continue
         try:
-            record = json.loads(path.read_text())
-            row, sid = record["row"], record["settings_id"]
-            system, rid = row["system"], row["run_id"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            row, sid = read_run_record(path)
+        except ValueError as exc:
             left_out.append({"file": str(path), "why": f"not a run record ({exc})"})
             continue
+        system, rid = row["system"], row["run_id"]
         if rid != path.stem:
             left_out.append({"file": str(path), "why": f"it holds the run {rid!r}"})
         elif sid != stored.get(system, {}).get("settings_id"):
