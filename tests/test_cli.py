@@ -92,3 +92,17 @@ def test_the_cart_pendulum_runs_the_orders_asked_for(monkeypatch, tmp_path):
     monkeypatch.setattr(cart_pendulum, "markdown_summary", lambda summary: "table")
     assert main(["reproduce", "cart-pendulum", "--out", str(tmp_path), "--orders", "1"]) == 0
     assert asked["orders"] == (1,)
+
+
+@pytest.mark.parametrize("command", [
+    ["reproduce", "cart-pendulum", "--out", "{file}"],
+    ["reproduce", "glider", "--quick", "--out", "{file}/under"],
+    ["bench", "--quick", "--json", "{file}/bench.json"],
+])
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, command):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    argv = [part.replace("{file}", str(blocker)) for part in command] + ["--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "a-file" in err and "Traceback" not in err

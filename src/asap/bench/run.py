@@ -6,11 +6,12 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
 
-from asap._io import write_json
+from asap._io import check_output_dir, write_json
 from asap.bench.accuracy import FINE_FACTOR
 from asap.bench.configurations import SYSTEMS, load_system, measure_configurations
 from asap.bench.nmpc import BASELINE_DURATION, run_baseline
@@ -93,6 +94,12 @@ def run_bench(
         cycles = QUICK_CYCLES if quick else CYCLES
     if not isinstance(cycles, int) or cycles < 1:
         raise ValueError(f"cycles must be a positive integer, got {cycles!r}")
+    if json_path is not None:
+        # minutes of timing must not end in a file that cannot be written
+        target = Path(json_path)
+        if target.is_dir():
+            raise ValueError(f"--json {str(target)!r} is a folder, not a file")
+        check_output_dir(target.parent, "the folder of --json")
 
     def say(text: str) -> None:
         if progress:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from asap._io import write_json, write_text
+from asap._io import ensure_output_dir, write_json, write_text
 from asap.controller import SAC
 from asap.cost import QuadraticTrackingCost, wrap_angle
 from asap.models import cart_pendulum
@@ -78,8 +78,7 @@ def run_cart_pendulum_study(
     out_dir: str | Path, *, orders=(1, 2), progress: bool = True, engine: str = "loop"
 ) -> dict:
     """Swing up with each order; write metrics, runs and a figure into ``out_dir``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_output_dir(out_dir, "the output folder")
     machine = machine_info()
     start = time.perf_counter()
     runs, results = [], {}

@@ -14,13 +14,12 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from asap._io import json_ready, write_json, write_text
+from asap._io import ensure_output_dir, json_ready, write_json, write_text
 from asap.actuators import as_rate_limits
 from asap.compilation import enable_compilation_cache
 from asap.provenance import machine_info
@@ -140,8 +139,7 @@ def run_study(
     of the summary, per controller), ``verdicts``, ``timing``, ``config``, ``files`` and
     ``markdown`` (the summary text).
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_output_dir(out_dir, "the output folder")
     machine_start = machine_info()
     cache = enable_compilation_cache(cache_dir)
     start = time.perf_counter()
