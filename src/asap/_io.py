@@ -57,7 +57,7 @@ def json_ready(value: Any) -> Any:
 
 
 def write_json(path: str | os.PathLike, data: Any) -> Path:
-    """Write ``data`` as indented JSON, atomically, through :func:`json_ready`.
+    """Write ``data`` as indented JSON, atomically, through [`json_ready`][asap._io.json_ready].
 
     The text is built before anything is written, so data that cannot be serialised
     leaves an existing file as it was.
@@ -81,7 +81,7 @@ def _writable(folder: Path) -> OSError | None:
 
 
 def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
-    """``path`` as a :class:`~pathlib.Path` if it is a writable folder or can be made
+    """``path`` as a `Path` if it is a writable folder or can be made
     one; makes nothing.
 
     For a command to call before its long work, so that a bad output folder is refused
@@ -127,7 +127,7 @@ def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
 
 def ensure_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
     """Make the output folder ``path`` (and its parents) if need be, and check that files
-    can be written in it (:func:`check_output_dir`).
+    can be written in it (`check_output_dir`).
 
     Parameters
     ----------

@@ -2,11 +2,13 @@
 
 A real actuator (a glider's pump and moving mass) cannot follow a command at once. The
 plant-side model here moves the actuator toward the command by at most ``rate * ts`` per
-sample (:func:`apply_rate_limits`); :func:`asap.simulate` applies it with
+sample ([`apply_rate_limits`][asap.actuators.apply_rate_limits]);
+[`asap.simulate`][asap.simulation.closed_loop.simulate] applies it with
 ``rate_limits=`` and tells the controller where the actuator really is
-(:meth:`asap.SAC.with_applied_control`), which is what an estimator must regress on.
+([`asap.SAC.with_applied_control`][asap.controller.SAC.with_applied_control]), which is what an
+estimator must regress on.
 An input map of the controller itself (what the plant can realise of a command at all)
-is :class:`asap.SAC`'s ``input_map``.
+is [`asap.SAC`][asap.controller.SAC]'s ``input_map``.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The indirect adaptive loop of Fig. 2: estimates feed the controller every cycle.
 
-At each sample an :class:`~asap.estimation.OnlineEstimator` processes the measured
+At each sample an [`OnlineEstimator`][asap.estimation._online.OnlineEstimator] processes the
+measured
 state and the input held over the last period; its estimate becomes the parameter
 vector the SAC controller predicts with, eqs. (2)-(3), and synthesises with, eq. (10),
 in the same cycle (certainty equivalence).
@@ -58,9 +59,10 @@ class AdaptiveSAC(RealtimeMixin):
     Parameters
     ----------
     controller:
-        A :class:`~asap.SAC` whose model is linear in the estimated parameters.
+        A [`SAC`][asap.controller.SAC] whose model is linear in the estimated parameters.
     estimator:
-        An :class:`~asap.estimation.OnlineEstimator` for the same system and sampling
+        An [`OnlineEstimator`][asap.estimation._online.OnlineEstimator] for the same system and
+        sampling
         period.
     """
 
@@ -184,7 +186,7 @@ def simulate_variants(
     (the parameters used each cycle, ``(K, p)``) and ``param_error``, the relative
     error ``(theta - theta*) / |theta*|`` against the plant's parameters (absolute where
     a true value is 0); the adaptive run also holds ``prediction_error`` and
-    ``excitation`` (see :class:`AdaptiveCycleInfo`).
+    ``excitation`` (see [`AdaptiveCycleInfo`][asap.adaptive.AdaptiveCycleInfo]).
     """
     theta0 = as_vector("theta0", theta0, adaptive.system.n_params)
     truth = np.asarray(plant.params)

@@ -18,8 +18,8 @@ Hessian of the predicted cost, so prediction and synthesis never disagree.
 The step derivatives are taken stage by stage. A step evaluates the extended field
 ``E(x) = (f(x, u, theta), l(x, t))`` at the four stage points ``X_i = x + c_i dt
 K_{i-1}[:n]``, ``K_i = E(X_i)``, and returns ``x + dt sum_i b_i K_i[:n]`` and
-``j = dt sum_i b_i K_i[n]`` (:data:`~asap.integrators.RK4_NODES` ``c``,
-:data:`~asap.integrators.RK4_WEIGHTS` ``b``). Everything but the ``K_i`` is linear, so
+``j = dt sum_i b_i K_i[n]`` ([`RK4_NODES`][asap.integrators.RK4_NODES] ``c``,
+[`RK4_WEIGHTS`][asap.integrators.RK4_WEIGHTS] ``b``). Everything but the ``K_i`` is linear, so
 with ``J_i = dE/dx (X_i)``, ``(n + 1, n)``, and ``S_i = dX_i/dx``:
 
     S_1 = I,   S_i = I + c_i dt (J_{i-1} S_{i-1})[:n],
@@ -39,13 +39,14 @@ compiles far faster than the same derivative nested through four stages.
 
 The two parts of ``E`` are differentiated apart: ``dl/dx`` by one reverse pass and
 ``d2l/dx2`` (weighted by ``lambda_i[n] = dt b_i``) by a Hessian of ``l``, and ``f`` only
-along the states it reads (:attr:`asap.System.states_read`, from the structure of the
+along the states it reads ([`asap.System.states_read`][asap.system.System.states_read], from the
+structure of the
 model's code): a column of ``df/dx``, and a row and column of ``d2/dX2 lambda^T f``, of
 a state ``f`` never reads are zero everywhere. The studies' glider and fish read 4 of
 their 6 states (not their position), which takes a third of the tangents out of both
 derivative passes, with the same numbers. The sequential sweeps are one
 matrix-vector, respectively two matrix-matrix products per step. All small products
-are broadcasts and sums (:mod:`asap._linalg`), which fuse, rather than ``dot`` library
+are broadcasts and sums (`asap._linalg`), which fuse, rather than ``dot`` library
 calls, which on the CPU cost more than the arithmetic.
 """
 
@@ -83,7 +84,8 @@ def adjoints(
     ``xs`` are the nominal states on the uniform grid ``times`` (``N + 1`` points) and
     ``controls[k]`` the nominal control held over step ``k``; ``stages`` are the RK4
     stage points of each step, ``(N, 4, n)``, as the prediction computed them
-    (:func:`asap.prediction.rollout_costs`), recomputed from ``xs`` if not given. Returns
+    ([`asap.prediction.rollout_costs`][asap.prediction.rollout_costs]), recomputed from ``xs`` if
+    not given. Returns
     ``(rho, omega)``, ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None`` for
     first order).
     """

@@ -199,8 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``asap`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit
-    status (:data:`EXIT_OK`, :data:`EXIT_FAILED_RUNS`, :data:`EXIT_INPUT`,
-    :data:`EXIT_INTERRUPTED`)."""
+    status ([`EXIT_OK`][asap.cli.EXIT_OK], [`EXIT_FAILED_RUNS`][asap.cli.EXIT_FAILED_RUNS],
+    [`EXIT_INPUT`][asap.cli.EXIT_INPUT],
+    [`EXIT_INTERRUPTED`][asap.cli.EXIT_INTERRUPTED])."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

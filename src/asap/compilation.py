@@ -10,15 +10,17 @@ the figures):
 * ``xla_cpu_use_fusion_emitters``: the newer fusion emitters compile the cycle in
   about 1.5 times the time at the same speed, so they are off;
 * ``xla_cpu_experimental_ynn_fusion_type``: XLA hands small reductions (the
-  broadcast-and-sum products of :mod:`asap._linalg`) to YNNPACK, whose call costs
+  broadcast-and-sum products of `asap._linalg`) to YNNPACK, whose call costs
   several times the arithmetic; the empty list keeps them in XLA's own kernels;
 * ``xla_disable_hlo_passes = cpu-parallel-task-assigner``: that pass splits a kernel
   over 120 stage points across two threads, and the hand-off costs more than the
   kernel.
 
-:func:`jit` is ``jax.jit`` with these options; every compiled controller program
-(:meth:`asap.SAC.plan`, :meth:`asap.SAC.step`, closed-loop simulation, the studies
-and the benchmark) goes through it or passes :data:`COMPILER_OPTIONS`. The options
+[`jit`][asap.compilation.jit] is ``jax.jit`` with these options; every compiled controller program
+([`asap.SAC.plan`][asap.controller.SAC.plan], [`asap.SAC.step`][asap.controller.SAC.step],
+closed-loop simulation, the studies
+and the benchmark) goes through it or passes
+[`COMPILER_OPTIONS`][asap.compilation.COMPILER_OPTIONS]. The options
 are XLA debug options that other backends ignore.
 
 Two more settings of XLA's CPU runtime cannot be passed per program; they are read
@@ -28,7 +30,8 @@ once, when JAX starts its CPU backend (the first computation of a process):
   1 KiB by default) into one function; every other loop runs as one runtime task per
   kernel per iteration. A cycle's prediction and candidate loops are a few tens of
   KiB, so each of their ~20 kernels per step paid that dispatch.
-  :func:`enable_single_kernel_loops` raises the limit to :data:`SMALL_LOOP_BYTES`
+  [`enable_single_kernel_loops`][asap.compilation.enable_single_kernel_loops] raises the limit to
+  [`SMALL_LOOP_BYTES`][asap.compilation.SMALL_LOOP_BYTES]
   through ``XLA_FLAGS``; ``import asap`` calls it, so it is in effect whenever asap is
   imported before the process's first JAX computation (measured: the second-order
   glider cycle 0.66 -> 0.54 ms, one core). Set ``ASAP_KEEP_XLA_FLAGS=1`` to leave
@@ -38,20 +41,21 @@ once, when JAX starts its CPU backend (the first computation of a process):
   one thread per core, and a cycle's many small kernels then pass between threads
   (and cores) at a cost above their work: the same cycle takes 0.52 ms with one
   thread and 0.58-0.62 ms with two. A process that runs one real-time loop should
-  call :func:`configure_cpu` with ``threads=1`` first; a process that runs batched
+  call [`configure_cpu`][asap.compilation.configure_cpu] with ``threads=1`` first; a process that
+  runs batched
   simulations on several threads (the studies) should not, since its threads' programs
   would then queue for the one pool thread. ``asap bench`` times the cycles with one
   thread (``--threads``).
 * **synchronous dispatch.** JAX hands each CPU computation to a runtime thread and
   returns at once; a real-time loop then waits for it, so every cycle pays a hand-off
-  between threads for nothing. :func:`configure_cpu` turns JAX's
+  between threads for nothing. [`configure_cpu`][asap.compilation.configure_cpu] turns JAX's
   ``jax_cpu_enable_async_dispatch`` off by default, and a cycle runs on the calling
   thread (measured: the second-order adaptive glider cycle in closed loop, ten
   compilations each, a median of 0.458 against 0.475 ms, and 0.453 to 0.473 ms
   against 0.438 to 0.501 ms; the cart-pendulum's adaptive overhead in pairs fell from
   +15 % to +4 to +6 % at first order).
 
-:func:`cpu_configuration` reports what is in effect.
+[`cpu_configuration`][asap.compilation.cpu_configuration] reports what is in effect.
 """
 
 from __future__ import annotations
@@ -74,7 +78,8 @@ COMPILER_OPTIONS: dict[str, Any] = {
 
 
 def jit(fun: Callable, **kwargs) -> Callable:
-    """``jax.jit(fun, **kwargs)`` compiled with :data:`COMPILER_OPTIONS`."""
+    """``jax.jit(fun, **kwargs)`` compiled with
+    [`COMPILER_OPTIONS`][asap.compilation.COMPILER_OPTIONS]."""
     return jax.jit(fun, compiler_options=dict(COMPILER_OPTIONS), **kwargs)
 
 

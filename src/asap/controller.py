@@ -22,7 +22,8 @@ Each cycle, from the measured state ``x0`` at ``t0``:
 The needle is applied on ``[tau, tau + lambda]`` (it starts at ``tau``) because that is
 the placement for which (8) is the second derivative of the cost (paper notes).
 Durations are whole numbers of samples and actions start on sample boundaries, so the
-control over a sampling interval is one value: what :meth:`SAC.step` returns is exactly
+control over a sampling interval is one value: what [`SAC.step`][asap.controller.SAC.step] returns
+is exactly
 what the prediction assumed for that interval. Committing actions, rather than
 discarding those that start later than the current sample, is what lets a short
 horizon place a push at the right phase of a swing (without it neither order swings
@@ -87,7 +88,8 @@ class Plan(NamedTuple):
         ``(N + 1,)`` d2J/dlambda2 (8) of the saturated schedule (zeros for first order).
     regularised : jax.Array
         ``(N + 1,)`` where ``lambda^2/2 Gamma + R`` was not positive definite and was
-        regularised (see :func:`asap.insertion.second_order_action`).
+        regularised (see
+        [`asap.insertion.second_order_action`][asap.insertion.second_order_action]).
     application_time : jax.Array
         the chosen tau.
     durations : jax.Array
@@ -166,12 +168,14 @@ class CycleInfo(NamedTuple):
 
 
 class Controller(Protocol):
-    """What a closed loop needs of a controller (:class:`SAC` and
-    :class:`~asap.AdaptiveSAC` are controllers).
+    """What a closed loop needs of a controller ([`SAC`][asap.controller.SAC] and
+    [`AdaptiveSAC`][asap.adaptive.AdaptiveSAC] are controllers).
 
     A controller is a pure cycle over an explicit state, so that a run compiles into
-    one program and batches with ``jax.vmap``; :func:`asap.simulate`,
-    :func:`asap.simulate_batch` and the benchmarks use only what is listed here.
+    one program and batches with ``jax.vmap``;
+    [`asap.simulate`][asap.simulation.closed_loop.simulate],
+    [`asap.simulate_batch`][asap.simulation.batch.simulate_batch] and the benchmarks use only what
+    is listed here.
     """
 
     system: System  # the model it plans with
@@ -193,7 +197,7 @@ class Controller(Protocol):
 
 @dataclass(frozen=True, eq=False)
 class SACSettings:
-    """The static configuration of a SAC controller (see :class:`SAC`)."""
+    """The static configuration of a SAC controller (see [`SAC`][asap.controller.SAC])."""
 
     horizon_steps: int
     dt: float
@@ -206,15 +210,16 @@ class SACSettings:
 
 
 class SAC(RealtimeMixin):
-    """First- or second-order sequential action control of a :class:`~asap.System`.
+    """First- or second-order sequential action control of a [`System`][asap.system.System].
 
     Parameters
     ----------
     system:
         The model the controller predicts with (its ``params`` are the controller's
-        parameter values unless ``theta`` is given to :meth:`plan`).
+        parameter values unless ``theta`` is given to `plan`).
     cost:
-        A :class:`~asap.Cost` (e.g. :class:`~asap.QuadraticTrackingCost`), eq. (3).
+        A [`Cost`][asap.cost.Cost] (e.g.
+        [`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost]), eq. (3).
     horizon:
         Prediction horizon ``T`` in seconds (at least ``ts``).
     ts:

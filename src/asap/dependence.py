@@ -3,7 +3,7 @@
 A model of a mobile robot rarely reads its position: the rates of a glider or a fish
 depend on the heading and the velocities, not on where the body is. The columns of
 ``df/dx`` for such states are zero everywhere, and so are their rows and columns in the
-Hessians of eq. (9). :mod:`asap.adjoint` takes its derivatives only along the states
+Hessians of eq. (9). [`asap.adjoint`][asap.adjoint] takes its derivatives only along the states
 the field reads, which saves a third of the controller's derivative work on the
 studies' models without changing a number.
 
@@ -146,7 +146,7 @@ def _propagate(closed: ClosedJaxpr, inputs: list[np.ndarray]) -> list[np.ndarray
 def jacobian_pattern(fn: Callable, *args, argnum: int = 0) -> np.ndarray:
     """The structural nonzero pattern of ``d fn(*args) / d args[argnum]``.
 
-    ``args`` are arrays or :class:`jax.ShapeDtypeStruct` (only their shapes and dtypes
+    ``args`` are arrays or `jax.ShapeDtypeStruct` (only their shapes and dtypes
     are used; nothing is evaluated). Returns a boolean ``(out_size, in_size)`` array
     over the flattened output (all leaves, in order) and the flattened ``args[argnum]``:
     ``False`` where the output element cannot depend on the input element, for any

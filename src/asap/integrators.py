@@ -29,7 +29,7 @@ def rk4_stages(
 
     Returns ``(y_next, stages)`` with ``stages[i]`` the argument of the ``i``-th field
     evaluation, ``(4, ...)``: what the discrete adjoint of the step differentiates
-    (:mod:`asap.adjoint`).
+    ([`asap.adjoint`][asap.adjoint]).
 
     With ``loop``, the four stages run as a loop over one evaluation of ``field``, with
     the tableau as the loop's data, rather than as four copies of it; the arithmetic is
@@ -61,7 +61,7 @@ _STAGE_SUMS = tuple(6.0 * b for b in RK4_WEIGHTS)  # (1, 2, 2, 1), exactly in fl
 
 
 def _stage_loop(field: VectorField, y, t, dt):
-    """:func:`rk4_stages` as a loop over its four stages."""
+    """[`rk4_stages`][asap.integrators.rk4_stages] as a loop over its four stages."""
     nodes = jnp.asarray(RK4_NODES, dtype=y.dtype)
     sums = jnp.asarray(_STAGE_SUMS, dtype=y.dtype)
 

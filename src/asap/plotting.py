@@ -1,7 +1,10 @@
 """Figures of closed-loop results (matplotlib, the non-interactive Agg backend).
 
-:func:`plot_result` is what :meth:`asap.SimulationResult.plot` draws: every state against
-its reference and every control over time. :func:`save_figure` writes a figure as PNG
+[`plot_result`][asap.plotting.plot_result] is what
+[`asap.SimulationResult.plot`][asap.simulation.result.SimulationResult.plot] draws: every state
+against
+its reference and every control over time. [`save_figure`][asap.plotting.save_figure] writes a
+figure as PNG
 and SVG atomically (a figure file is complete or absent), which the studies use.
 """
 
@@ -59,7 +62,7 @@ def plot_result(result: SimulationResult, path: str | os.PathLike | None = None)
     Parameters
     ----------
     result:
-        A :class:`~asap.SimulationResult`.
+        A [`SimulationResult`][asap.simulation.result.SimulationResult].
     path:
         If given, the figure is also saved there as PNG (atomically).
 

@@ -1,7 +1,8 @@
 """Prediction, eqs. (2)-(3): the trajectory and the cost under a piecewise-constant control.
 
-The state and the running cost are integrated together with RK4 (:func:`step_map`), so
-that the cost has the prediction's accuracy; the adjoints (:mod:`asap.adjoint`) are the
+The state and the running cost are integrated together with RK4
+([`step_map`][asap.prediction.step_map]), so
+that the cost has the prediction's accuracy; the adjoints ([`asap.adjoint`][asap.adjoint]) are the
 exact derivatives of this discrete prediction.
 """
 
@@ -31,8 +32,10 @@ def step_map(
     """One RK4 prediction step ``(x, t, u) -> (x_next, running cost accrued)``.
 
     With ``with_stages``, also the four stage points of the step, ``(4, n)``, which
-    :func:`asap.adjoint.adjoints` differentiates at. ``loop_stages`` runs the four stages as a loop
-    (:func:`asap.integrators.rk4_stages`), which the nominal prediction does.
+    [`asap.adjoint.adjoints`][asap.adjoint.adjoints] differentiates at. ``loop_stages`` runs the
+    four stages as a loop
+    ([`asap.integrators.rk4_stages`][asap.integrators.rk4_stages]), which the nominal prediction
+    does.
     """
     field = extended_field(system, cost, theta)
 
@@ -68,12 +71,14 @@ def rollout(
 
 
 def rollout_costs(system, cost, theta, t0, x0, controls, dt, with_stages: bool = False):
-    """:func:`rollout` with the cost split: ``(states, running (N,), terminal)``.
+    """[`rollout`][asap.prediction.rollout] with the cost split: ``(states, running (N,),
+    terminal)``.
 
     ``running[k]`` is the running cost accrued over step ``k``. With ``with_stages``,
     also the RK4 stage points of every step, ``(N, 4, n)``, for
-    :func:`asap.adjoint.adjoints`. The stages of a step run as a loop
-    (:func:`asap.integrators.rk4_stages`), so the prediction compiles one copy of the
+    [`asap.adjoint.adjoints`][asap.adjoint.adjoints]. The stages of a step run as a loop
+    ([`asap.integrators.rk4_stages`][asap.integrators.rk4_stages]), so the prediction compiles one
+    copy of the
     model rather than four.
     """
     step = step_map(system, cost, theta, dt, with_stages=True, loop_stages=True)
@@ -111,5 +116,5 @@ def tail_cost(system, cost, theta, t0, k0, x_k0, controls, dt) -> jax.Array:
 
 
 def rollout_cost(system, cost, theta, t0, x0, controls, dt) -> jax.Array:
-    """The cost (3) of :func:`rollout` alone."""
+    """The cost (3) of [`rollout`][asap.prediction.rollout] alone."""
     return rollout(system, cost, theta, t0, x0, controls, dt)[1]

@@ -4,7 +4,8 @@ A controller's state is a pytree (the adaptive one has about twenty arrays: the
 committed controls, the estimates, covariances and filter states). Every leaf passed
 into and out of a compiled function costs a fixed dispatch time, on this kind of
 machine about as much as the estimator's arithmetic; with twenty leaves the call cost
-more than the cycle's work. :class:`StatePacker` keeps the state between calls as
+more than the cycle's work. [`StatePacker`][asap.realtime.StatePacker] keeps the state between calls
+as
 **one** float64 vector, unpacked and repacked inside the compiled cycle, so a call
 passes three arrays in and two out whatever the state holds.
 """

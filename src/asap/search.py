@@ -4,14 +4,14 @@ Both follow Ansari & Murphey (IEEE T-RO 2016), on the prediction grid of one cyc
 
 * the **application time** ``tau`` minimises ``||u2*_sat(t)|| + dJ/dlambda(t) +
   (t - t0)^beta`` over a window after ``t0``, on sample boundaries
-  (:func:`application_time`);
+  ([`application_time`][asap.search.application_time]);
 * the **duration** ``lambda`` is the longest of ``lambda_max, lambda_max / 2, ...``
   whose needle, simulated from ``tau`` on, lowers the predicted cost
-  (:func:`duration_search`); if none does, nothing is applied.
+  ([`duration_search`][asap.search.duration_search]); if none does, nothing is applied.
 
 The needle sits on ``[tau, tau + lambda]``: (8) is the second derivative of the cost
 for a needle that starts at ``tau`` (the paper notes). Everything here is pure and
-jittable; :meth:`asap.SAC.cycle` chains it.
+jittable; [`asap.SAC.cycle`][asap.controller.SAC.cycle] chains it.
 """
 
 from __future__ import annotations

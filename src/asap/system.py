@@ -1,6 +1,7 @@
 """Control-affine models, eq. (1): ``xdot = f(x, u, theta) = g(x, theta) + h(x, theta) u``.
 
-A user writes ``dynamics(x, u, theta) -> xdot`` as a plain JAX function; :class:`System`
+A user writes ``dynamics(x, u, theta) -> xdot`` as a plain JAX function;
+[`System`][asap.system.System]
 derives the drift ``g``, the input matrix ``h`` and every derivative the controllers need
 by automatic differentiation, and checks on sample points that the model really is
 affine in ``u`` (second-order SAC, eq. (10), is derived for that class only).
@@ -123,10 +124,11 @@ class System:
     def states_read(self) -> tuple[int, ...]:
         """The indices of the states ``f`` can depend on, ascending.
 
-        Read from the structure of ``dynamics`` (:func:`asap.dependence.read_states`),
+        Read from the structure of ``dynamics``
+        ([`asap.dependence.read_states`][asap.dependence.read_states]),
         not from sample values: a state left out is one ``f`` never reads, such as a
         mobile robot's position. Derivatives with respect to the other states are zero
-        everywhere, so :mod:`asap.adjoint` does not take them.
+        everywhere, so [`asap.adjoint`][asap.adjoint] does not take them.
         """
         return read_states(self.dynamics, self.n_states, self.n_inputs, self.n_params)
 
@@ -254,7 +256,8 @@ def input_extremes(system: System) -> tuple[np.ndarray, np.ndarray]:
 
 
 def check_control_affine(system: System, states: np.ndarray, inputs: np.ndarray) -> None:
-    """Raise :class:`NotControlAffineError` unless ``f`` is affine in ``u`` at the samples.
+    """Raise [`NotControlAffineError`][asap.system.NotControlAffineError] unless ``f`` is affine in
+    ``u`` at the samples.
 
     Two tests, both exact for an affine map: the second derivative of ``f`` in ``u``
     vanishes at the sample inputs, and ``f(x, u) = f(x, 0) + h(x) u`` holds at the ends

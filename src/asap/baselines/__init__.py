@@ -1,10 +1,12 @@
 """Baselines to compare single-action control against.
 
-* :class:`NMPC`: nonlinear model predictive control with CasADi and IPOPT (RK4 multiple
+* [`NMPC`][asap.baselines.nmpc.NMPC]: nonlinear model predictive control with CasADi and IPOPT (RK4
+  multiple
   shooting, warm-started, optional input rate constraints, the model parameters as a
   solver parameter so that a certainty-equivalent adaptive variant needs no rebuild).
-* :func:`run_nmpc`: its closed loop, with the plant integration of
-  :func:`asap.simulate`, returning a :class:`~asap.simulation.SimulationResult`.
+* [`run_nmpc`][asap.baselines.nmpc.run_nmpc]: its closed loop, with the plant integration of
+  [`asap.simulate`][asap.simulation.closed_loop.simulate], returning a
+  [`SimulationResult`][asap.simulation.result.SimulationResult].
 
 CasADi is an optional dependency (``pip install 'asap[baselines]'``); it is imported
 only when an NMPC is built, so importing this package does not need it.

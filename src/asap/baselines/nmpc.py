@@ -9,22 +9,27 @@ with the measured state ``x``::
           |u_0 - u_prev| <= rate ts,  |u_{k+1} - u_k| <= rate ts     (if rate limits)
 
 with ``e_k = x_k - x_d(t + k ts)`` (angle states wrapped), i.e. the tracking cost of the
-SAC studies (:class:`~asap.cost.QuadraticTrackingCost`, whose ``1/2`` is kept) as a
+SAC studies ([`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost], whose ``1/2`` is kept) as a
 left Riemann sum on the shooting grid, plus a control weight ``R``. The first control
 is applied for one sample, then the problem is solved again from the next state,
 warm-started from the previous solution shifted by one interval.
 
 The measured state, the model parameters ``theta``, the reference on the grid and the
 previous control are parameters of one NLP built once, so that the certainty-equivalent
-adaptive variant (:func:`run_nmpc` with an ``estimator``) passes new estimates each
+adaptive variant ([`run_nmpc`][asap.baselines.nmpc.run_nmpc] with an ``estimator``) passes new
+estimates each
 sample without rebuilding anything.
 
-The model must be available as CasADi expressions. :func:`glider_dynamics_casadi` is
-the CasADi transcription of :func:`asap.models.glider.glider_dynamics` (the 18 lumped
+The model must be available as CasADi expressions.
+[`glider_dynamics_casadi`][asap.baselines.nmpc.glider_dynamics_casadi] is
+the CasADi transcription of
+[`asap.models.glider.glider_dynamics`][asap.models.glider.glider_dynamics] (the 18 lumped
 parameters), term for term (the regressor of (27)-(29) times ``theta``, the same
 smoothing at rest); the tests check the two agree to 1e-12 on random states, inputs
-and parameters. A :class:`~asap.system.System` built by :func:`asap.models.glider` is
-recognised (:func:`casadi_dynamics`); any other model is passed as a callable
+and parameters. A [`System`][asap.system.System] built by [`asap.models.glider`][asap.models.glider]
+is
+recognised ([`casadi_dynamics`][asap.baselines.nmpc.casadi_dynamics]); any other model is passed as
+a callable
 ``f(x, u, theta)`` on CasADi symbols with its dimensions.
 """
 
@@ -96,8 +101,9 @@ def _casadi():
 def glider_dynamics_casadi(x, u, theta, speed_epsilon: float = SPEED_EPSILON):
     """The glider in the lumped parameters as CasADi expressions, ``(6, 1)``.
 
-    A transcription of :func:`asap.models.glider.glider_dynamics` and
-    :func:`~asap.models.glider.glider_regressor`, line for line: the same kinematics
+    A transcription of [`asap.models.glider.glider_dynamics`][asap.models.glider.glider_dynamics]
+    and
+    [`glider_regressor`][asap.models.glider.glider_regressor], line for line: the same kinematics
     (18)-(20), the same regressor rows of (27)-(29) (``V v3 = V^2 sin(alpha)``...) and
     the same smoothing ``V_eps``, ``alpha_eps`` at rest (both branches of the
     half-angle denominator are finite, as in the JAX model, so IPOPT's derivatives
@@ -138,15 +144,17 @@ _TRANSCRIPTIONS: dict[Callable, Callable] = {glider_dynamics: glider_dynamics_ca
 
 
 def casadi_dynamics(system: System) -> CasadiDynamics:
-    """The CasADi form of a :class:`~asap.system.System`'s dynamics, where asap has one.
+    """The CasADi form of a [`System`][asap.system.System]'s dynamics, where asap has one.
 
-    Recognises :func:`asap.models.glider` (also with a non-default ``speed_epsilon``,
+    Recognises [`asap.models.glider`][asap.models.glider] (also with a non-default
+    ``speed_epsilon``,
     which it carries as a ``functools.partial``).
 
     Raises
     ------
     TypeError
-        For any other model: pass its dynamics to :class:`NMPC` as a CasADi callable.
+        For any other model: pass its dynamics to [`NMPC`][asap.baselines.nmpc.NMPC] as a CasADi
+        callable.
     """
     fn, keywords = system.dynamics, {}
     if isinstance(fn, functools.partial) and not fn.args:
@@ -204,18 +212,20 @@ class NMPCSolution(NamedTuple):
 class NMPC:
     """Nonlinear MPC by RK4 multiple shooting, solved by IPOPT through CasADi.
 
-    Stateful: it keeps the last solution to warm-start the next :meth:`solve`
-    (:meth:`reset` forgets it).
+    Stateful: it keeps the last solution to warm-start the next `solve`
+    (`reset` forgets it).
 
     Parameters
     ----------
     model:
-        A :class:`~asap.system.System` with a known CasADi transcription (see
-        :func:`casadi_dynamics`; its bounds, names and parameters are the defaults), or
+        A [`System`][asap.system.System] with a known CasADi transcription (see
+        [`casadi_dynamics`][asap.baselines.nmpc.casadi_dynamics]; its bounds, names and parameters
+        are the defaults), or
         a callable ``f(x, u, theta) -> xdot`` on CasADi column vectors, with
         ``n_states``, ``n_inputs`` and ``n_params``.
     cost:
-        A :class:`~asap.cost.QuadraticTrackingCost`: its ``Q``, ``P``, reference and
+        A [`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost]: its ``Q``, ``P``, reference
+        and
         angle states define the tracking part of the objective (the module notes).
     horizon, ts:
         Prediction horizon and sample period (s); ``N = round(horizon / ts)`` shooting
@@ -227,7 +237,7 @@ class NMPC:
     input_bounds:
         ``(lower, upper)``; default the System's bounds (unbounded for a callable).
     theta:
-        Default model parameters for :meth:`solve` (default the System's).
+        Default model parameters for `solve` (default the System's).
     rate_limits:
         Optional largest rate of each input (units/s; a sequence in input order or a
         mapping by input name, ``inf`` for unlimited): the constraints
@@ -240,14 +250,14 @@ class NMPC:
         IPOPT's iteration cap and tolerance.
     ipopt_options:
         More IPOPT options (without the ``ipopt.`` prefix), over
-        :data:`DEFAULT_IPOPT_OPTIONS` and the warm start's.
+        `DEFAULT_IPOPT_OPTIONS` and the warm start's.
     warm_start:
         ``"primal-dual"`` (default): start each solve from the previous solution
         shifted by one interval, its multipliers too, with IPOPT's
         ``warm_start_init_point`` and a small initial barrier ``mu_init = 1e-5``
         (on the glider it halves IPOPT's iterations against ``"primal"``); a second
         IPOPT instance with IPOPT's defaults solves cold (the first solve, after
-        :meth:`reset` or a failure).
+        `reset` or a failure).
         ``"primal"``: the shifted states and controls only, IPOPT's default barrier.
         ``"none"``: every solve starts from the previous control held over the horizon
         and the trajectory it produces.
@@ -468,7 +478,7 @@ class NMPC:
         x:
             ``(n,)`` measured state.
         theta:
-            ``(p,)`` model parameters (default :attr:`theta`): an estimate in the
+            ``(p,)`` model parameters (default `theta`): an estimate in the
             adaptive variant; nothing is rebuilt when it changes.
         u_prev:
             ``(m,)`` the control held over the last sample (where the actuator is):
@@ -555,7 +565,8 @@ def _shift(values: np.ndarray, blocks: Sequence[tuple[int, int]]) -> np.ndarray:
 # ---------------------------------------------------------------------- closed loop
 
 class NMPCInfo(NamedTuple):
-    """Per-sample record of :func:`run_nmpc` (stacked into ``result.info``)."""
+    """Per-sample record of [`run_nmpc`][asap.baselines.nmpc.run_nmpc] (stacked into
+    ``result.info``)."""
 
     theta: np.ndarray  # (p,) the parameters the NMPC used at this sample
     solve_time: np.ndarray  # IPOPT call (s); cycle_time adds estimation and set-up
@@ -584,7 +595,8 @@ def run_nmpc(
 ) -> SimulationResult:
     """Run ``nmpc`` in closed loop on ``plant`` from ``x0`` for ``t_final`` seconds.
 
-    The plant is integrated as in :func:`asap.simulate` (:func:`asap.simulation.plant_step`,
+    The plant is integrated as in [`asap.simulate`][asap.simulation.closed_loop.simulate]
+    ([`asap.simulation.plant_step`][asap.simulation.plant.plant_step],
     RK4 with ``substeps`` per sample under a zero-order hold, the running cost along).
 
     Parameters
@@ -592,21 +604,23 @@ def run_nmpc(
     plant:
         The true system (its ``params`` are the true parameters).
     nmpc:
-        The controller; it is :meth:`~NMPC.reset` first.
+        The controller; it is [`reset`][asap.baselines.nmpc.NMPC.reset] first.
     x0, t_final:
         Initial state and duration (s).
     theta0:
         The NMPC's model parameters (default ``nmpc.theta``); with an estimator, its
         initial estimate.
     estimator:
-        An :class:`~asap.estimation.OnlineEstimator` of the NMPC's model parameters:
+        An [`OnlineEstimator`][asap.estimation._online.OnlineEstimator] of the NMPC's model
+        parameters:
         the certainty-equivalent adaptive variant. At each sample it is updated with
         the measured state and the control held over the last sample, and its
         estimate is the NMPC's ``theta``.
     rate_limits:
-        A slow actuator on the plant side, as in :func:`asap.simulate` (the plant's
+        A slow actuator on the plant side, as in
+        [`asap.simulate`][asap.simulation.closed_loop.simulate] (the plant's
         control moves toward the command by at most ``rate * ts`` per sample). To make
-        the NMPC respect the rates, give them to :class:`NMPC` too.
+        the NMPC respect the rates, give them to [`NMPC`][asap.baselines.nmpc.NMPC] too.
     substeps:
         RK4 steps per sample for the plant.
     u0:
@@ -622,9 +636,10 @@ def run_nmpc(
     Returns
     -------
     SimulationResult
-        As :func:`asap.simulate`'s "loop" engine: ``cycle_time[k]`` is the wall time of
+        As [`asap.simulate`][asap.simulation.closed_loop.simulate]'s "loop" engine:
+        ``cycle_time[k]`` is the wall time of
         sample ``k``'s estimator update and NMPC solve; ``info`` holds the fields of
-        :class:`NMPCInfo`, and ``commanded_control`` with ``rate_limits``.
+        [`NMPCInfo`][asap.baselines.nmpc.NMPCInfo], and ``commanded_control`` with ``rate_limits``.
     """
     if not isinstance(plant, System):
         raise TypeError(f"plant must be an asap.System, got {type(plant).__name__}")

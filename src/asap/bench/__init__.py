@@ -11,25 +11,27 @@ What is measured, and how:
   integration between calls is not timed. The time therefore includes JAX's dispatch of
   the call; ``dispatch_ms`` is the same dispatch for a compiled program with the same
   inputs and outputs that computes nothing, i.e. the floor no faster cycle gets under
-  (:mod:`asap.bench.timing`).
+  (`asap.bench.timing`).
 * **Compile time**: tracing, lowering and XLA compilation of that cycle, with the
-  study's XLA options (:attr:`asap.studies.settings.RunnerSettings.compiler_options`),
+  study's XLA options
+  ([`asap.studies.settings.RunnerSettings.compiler_options`][asap.studies.settings.RunnerSettings.compiler_options]),
   in a process where other programs may already have been compiled (as in a study).
 * **Prediction accuracy** each cycle runs at: the controller's predicted trajectory (its
-  RK4 :func:`asap.prediction.rollout` with its own ``dt``) against the same rollout on a
+  RK4 [`asap.prediction.rollout`][asap.prediction.rollout] with its own ``dt``) against the same
+  rollout on a
   64 times finer grid, under the controls it has committed, at a state of the timed
-  closed loop (its middle sample) (:mod:`asap.bench.accuracy`).
+  closed loop (its middle sample) (`asap.bench.accuracy`).
 * **Growth with the horizon**: the same configuration at several horizons, with a
   least-squares line ``median_ms = a + b N`` over the horizon steps ``N``
-  (:mod:`asap.bench.scaling`).
+  (`asap.bench.scaling`).
 * Optionally **whole studies** (the glider's and the fish's, from
-  :mod:`asap.studies.registry`), each in a fresh process (:mod:`asap.bench.studies`),
-  and the **NMPC baseline** (:mod:`asap.baselines.nmpc`) against second-order SAC on
-  the same glider scenarios (:mod:`asap.bench.nmpc`).
+  [`asap.studies.registry`][asap.studies.registry]), each in a fresh process (`asap.bench.studies`),
+  and the **NMPC baseline** (`asap.baselines.nmpc`) against second-order SAC on
+  the same glider scenarios (`asap.bench.nmpc`).
 
-Which systems and configurations are timed is in :mod:`asap.bench.configurations`, the
-targets in :mod:`asap.bench.targets`, the printed tables in :mod:`asap.bench.report`
-and the command in :mod:`asap.bench.run`.
+Which systems and configurations are timed is in `asap.bench.configurations`, the
+targets in `asap.bench.targets`, the printed tables in `asap.bench.report`
+and the command in `asap.bench.run`.
 
 Every figure is taken on whatever machine runs it, loaded or not: the machine, its load
 averages before and after and at each row are recorded with it. No test asserts a time.

@@ -1,7 +1,8 @@
 """The integration error a controller's prediction runs at.
 
 SAC predicts with RK4 at its own step ``dt``; the reference is the same rollout on a
-grid :data:`FINE_FACTOR` times finer, under the same controls, so that the difference
+grid [`FINE_FACTOR`][asap.bench.accuracy.FINE_FACTOR] times finer, under the same controls, so that
+the difference
 is the prediction's integration error alone.
 """
 
@@ -39,7 +40,8 @@ def prediction_accuracy(
 ) -> dict[str, Any]:
     """Integration error of the predicted trajectory over the horizon.
 
-    The prediction is :func:`asap.prediction.rollout` with step ``dt`` under ``controls``
+    The prediction is [`asap.prediction.rollout`][asap.prediction.rollout] with step ``dt`` under
+    ``controls``
     ``(N, m)`` (each held over its step), the reference the same rollout with step
     ``dt / fine`` (each control held over ``fine`` steps), compared on the coarse grid.
     Both are one program: one compilation, not two.

@@ -1,8 +1,9 @@
 """What ``asap bench`` times: the studies' systems, each configuration a row of cycles.
 
 A configuration is a system (its study's spec and settings, from
-:mod:`asap.studies.registry`), a SAC order, adaptive or not, and a horizon. Each is
-timed with :func:`~asap.bench.timing.time_closed_loop` on the study's plant, from the
+[`asap.studies.registry`][asap.studies.registry]), a SAC order, adaptive or not, and a horizon. Each
+is
+timed with [`time_closed_loop`][asap.bench.timing.time_closed_loop] on the study's plant, from the
 study's initial state, with the true parameters.
 """
 
@@ -26,7 +27,7 @@ class BenchSystem(NamedTuple):
     """A study's system and settings, as the benchmark uses them."""
 
     name: str
-    """The study's name (one of :data:`SYSTEMS`)."""
+    """The study's name (one of [`SYSTEMS`][asap.bench.configurations.SYSTEMS])."""
     spec: StudySpec
     """The system: plant, cost, model, estimator, input map."""
     config: StudyConfig
@@ -36,12 +37,12 @@ class BenchSystem(NamedTuple):
 
 
 def load_system(name: str) -> BenchSystem:
-    """The study spec and configuration of one of :data:`SYSTEMS`.
+    """The study spec and configuration of one of [`SYSTEMS`][asap.bench.configurations.SYSTEMS].
 
     Raises
     ------
     ValueError
-        For a ``name`` not in :data:`SYSTEMS`.
+        For a ``name`` not in [`SYSTEMS`][asap.bench.configurations.SYSTEMS].
     asap.studies.registry.UnknownStudyError
         If the registry has no parameter-error study of that name.
     """
@@ -67,7 +68,7 @@ def cycle_row(
     controller:
         The controller timed (its SAC gives the horizon, sample and step).
     stats:
-        What :func:`~asap.bench.timing.time_closed_loop` measured.
+        What [`time_closed_loop`][asap.bench.timing.time_closed_loop] measured.
     """
     sac = controller.sac
     return {
@@ -101,7 +102,7 @@ def measure_configurations(
     Parameters
     ----------
     bench:
-        The system (:func:`load_system`).
+        The system ([`load_system`][asap.bench.configurations.load_system]).
     orders:
         SAC orders.
     adaptive:
@@ -118,7 +119,8 @@ def measure_configurations(
     Returns
     -------
     list of dict
-        One :func:`cycle_row` per configuration, with ``measurements`` (``"closed
+        One [`cycle_row`][asap.bench.configurations.cycle_row] per configuration, with
+        ``measurements`` (``"closed
         loop"`` or ``"replayed from the adaptive run"``) and ``compiler_options``.
     """
     config = bench.config if horizon is None else bench.config.replace(horizon=float(horizon))

@@ -1,4 +1,4 @@
-"""The NMPC baseline (:mod:`asap.baselines`) side by side with second-order SAC.
+"""The NMPC baseline ([`asap.baselines`][asap.baselines]) side by side with second-order SAC.
 
 The same glider scenarios, plant, horizon, sample, tracking cost, input bounds and
 initial state for both; what differs is the controller, and each is timed per step as
@@ -74,21 +74,24 @@ def run_baseline(
 ) -> dict[str, Any]:
     """NMPC (CasADi/IPOPT) and second-order SAC side by side on the glider.
 
-    Same plant (:func:`asap.models.glider`, RK4 with 10 substeps per sample), horizon
+    Same plant ([`asap.models.glider`][asap.models.glider], RK4 with 10 substeps per sample),
+    horizon
     (3 s), sample (0.1 s), tracking cost (the study's ``Q``, ``P`` and reference), input
     bounds and initial state, in this process, one scenario after the other (see
-    :data:`BASELINE_SCENARIOS`). The control weights differ, each the one its
+    [`BASELINE_SCENARIOS`][asap.bench.nmpc.BASELINE_SCENARIOS]). The control weights differ, each
+    the one its
     controller was tuned with (SAC's ``R`` weighs an action in eq. (10), the NMPC's
     the control in its objective). Per-step times: SAC's compiled cycle called from
-    Python (:func:`asap.simulate`'s loop), the NMPC's estimator update and IPOPT solve
-    (:func:`asap.baselines.run_nmpc`). CasADi must be installed.
+    Python ([`asap.simulate`][asap.simulation.closed_loop.simulate]'s loop), the NMPC's estimator
+    update and IPOPT solve
+    ([`asap.baselines.run_nmpc`][asap.baselines.nmpc.run_nmpc]). CasADi must be installed.
 
     Parameters
     ----------
     duration:
         Length (s) of each scenario.
     scenarios:
-        Which of :data:`BASELINE_SCENARIOS`.
+        Which of [`BASELINE_SCENARIOS`][asap.bench.nmpc.BASELINE_SCENARIOS].
     zeta:
         Initial relative parameter error of the adaptive scenario.
     order:

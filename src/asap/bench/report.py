@@ -26,7 +26,7 @@ def format_cycles(rows: list[dict]) -> str:
 
 
 def format_baseline(baseline: dict) -> str:
-    """The baseline's scenarios (:func:`~asap.bench.nmpc.run_baseline`) as a text table."""
+    """The baseline's scenarios ([`run_baseline`][asap.bench.nmpc.run_baseline]) as a text table."""
     lines = [f"NMPC baseline on the glider, {baseline['duration_s']:g} s per scenario",
              f"{'scenario':13} {'ctrl':5} {'median ms':>9} {'p95 ms':>8} {'RMSE m':>7} "
              f"{'m0 rev/100s':>11} {'speed-up':>8} {'RMSE x':>6} {'goal':>5}"]
@@ -45,7 +45,7 @@ def format_baseline(baseline: dict) -> str:
 
 def _format_cpu_runtime(cpu: dict[str, Any] | None) -> str:
     """One line on the XLA CPU runtime the cycles ran under
-    (:func:`asap.compilation.cpu_configuration`)."""
+    ([`asap.compilation.cpu_configuration`][asap.compilation.cpu_configuration])."""
     if not cpu:
         return "XLA CPU runtime: not recorded"
     loops = {True: f"on (loops under {cpu.get('small_loop_bytes')} bytes)", False: "off",
@@ -57,7 +57,7 @@ def _format_cpu_runtime(cpu: dict[str, Any] | None) -> str:
 
 
 def format_report(results: dict) -> str:
-    """The printed report of :func:`~asap.bench.run.run_bench`, from its results."""
+    """The printed report of [`run_bench`][asap.bench.run.run_bench], from its results."""
     m = results["machine"]
     lines = [
         f"asap bench: {m.get('cpus')} CPUs ({m.get('cpu_model') or 'unknown CPU'}), load "

@@ -45,25 +45,26 @@ def run_bench(
     json_path:
         Where to write the results (atomically), or ``None``.
     systems:
-        Which of :data:`~asap.bench.configurations.SYSTEMS`; one the study registry does
+        Which of [`SYSTEMS`][asap.bench.configurations.SYSTEMS]; one the study registry does
         not have is skipped and named in ``systems_skipped``.
     orders:
         SAC orders (each timed adaptive and not).
     quick:
-        For tests and CI, not for reporting: :data:`~asap.bench.timing.QUICK_CYCLES`
-        cycles, compiled with :data:`~asap.bench.timing.QUICK_COMPILER_OPTIONS`, the
+        For tests and CI, not for reporting: [`QUICK_CYCLES`][asap.bench.timing.QUICK_CYCLES]
+        cycles, compiled with [`QUICK_COMPILER_OPTIONS`][asap.bench.timing.QUICK_COMPILER_OPTIONS],
+        the
         growth measured on three short horizons of the cheapest configuration (lowest
         order, non-adaptive) and studies (if asked for) in their quick versions.
     cycles:
-        Timed cycles per configuration (default :data:`~asap.bench.timing.CYCLES`, or
-        :data:`~asap.bench.timing.QUICK_CYCLES`).
+        Timed cycles per configuration (default [`CYCLES`][asap.bench.timing.CYCLES], or
+        [`QUICK_CYCLES`][asap.bench.timing.QUICK_CYCLES]).
     studies:
         Also run each system's whole study (minutes) and record its wall time.
     baseline:
-        ``"nmpc"``: also run :func:`~asap.bench.nmpc.run_baseline`.
+        ``"nmpc"``: also run [`run_baseline`][asap.bench.nmpc.run_baseline].
     duration:
         Length (s) of each baseline scenario (default
-        :data:`~asap.bench.nmpc.BASELINE_DURATION`).
+        [`BASELINE_DURATION`][asap.bench.nmpc.BASELINE_DURATION]).
     progress:
         Print what is being measured.
     command:
@@ -182,6 +183,7 @@ def run_bench(
 
 
 def _machine() -> dict[str, Any]:
-    """:func:`asap.provenance.machine_info` and whether JAX computes in float64: the
+    """[`asap.provenance.machine_info`][asap.provenance.machine_info] and whether JAX computes in
+    float64: the
     precision of every timed cycle."""
     return {**machine_info(), "x64": bool(jax.config.jax_enable_x64)}

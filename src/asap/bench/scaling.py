@@ -14,7 +14,8 @@ from asap.bench.targets import TARGETS
 from asap.bench.timing import CYCLES
 
 SCALING_HORIZONS = {"glider": (1.5, 3.0, 6.0, 12.0), "fish": (5.0, 10.0, 20.0, 40.0)}
-"""Horizons (s) of the growth measurement; ``--quick`` uses :data:`QUICK_SCALING_HORIZONS`."""
+"""Horizons (s) of the growth measurement; ``--quick`` uses
+[`QUICK_SCALING_HORIZONS`][asap.bench.scaling.QUICK_SCALING_HORIZONS]."""
 QUICK_SCALING_HORIZONS = {"glider": (1.0, 2.0, 3.0), "fish": (2.0, 5.0, 10.0)}
 """Horizons (s) of the growth measurement of ``asap bench --quick``."""
 
@@ -58,7 +59,7 @@ def horizon_scaling(
     Parameters
     ----------
     rows:
-        Rows of cycles (:func:`~asap.bench.configurations.cycle_row`) of one system,
+        Rows of cycles ([`cycle_row`][asap.bench.configurations.cycle_row]) of one system,
         order and adaptivity, at different horizons.
     limit:
         The largest relative residual of the line for the growth to count as linear.
@@ -67,7 +68,8 @@ def horizon_scaling(
     -------
     dict
         ``system``, ``order``, ``adaptive``, ``points`` (per horizon), ``fit`` (of the
-        medians, :func:`linear_fit`), ``fit_of_min`` (of the fastest cycles),
+        medians, [`linear_fit`][asap.bench.scaling.linear_fit]), ``fit_of_min`` (of the fastest
+        cycles),
         ``linear`` and ``criterion``.
     """
     rows = sorted(rows, key=lambda r: r["horizon_steps"])
@@ -102,7 +104,8 @@ def measure_scaling(
     extra_compiler_options: Mapping[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Time one configuration of ``bench`` at each of ``horizons``: :func:`horizon_scaling`.
+    """Time one configuration of ``bench`` at each of ``horizons``:
+    [`horizon_scaling`][asap.bench.scaling.horizon_scaling].
 
     Parameters
     ----------

@@ -25,7 +25,7 @@ def study_wall_time(name: str, quick: bool = False) -> dict[str, Any]:
     Parameters
     ----------
     name:
-        One of :data:`~asap.bench.configurations.SYSTEMS`.
+        One of [`SYSTEMS`][asap.bench.configurations.SYSTEMS].
     quick:
         Run the study's quick version.
 
@@ -58,11 +58,13 @@ def study_wall_time(name: str, quick: bool = False) -> dict[str, Any]:
 
 
 def run_studies(systems: Sequence[BenchSystem], quick: bool = False) -> dict[str, Any]:
-    """Each system's whole study, each in a fresh process: :func:`study_wall_time`.
+    """Each system's whole study, each in a fresh process:
+    [`study_wall_time`][asap.bench.studies.study_wall_time].
 
     A fresh process starts with XLA's default CPU thread pool (``NPROC`` removed from
     its environment), which the studies' threads of batched runs need, whatever this
-    process's pool is (:func:`asap.compilation.configure_cpu`); and its time is what
+    process's pool is ([`asap.compilation.configure_cpu`][asap.compilation.configure_cpu]); and its
+    time is what
     ``asap reproduce`` costs. ``wall_s`` is measured inside that process.
 
     Parameters

@@ -13,7 +13,8 @@ TARGETS = {
     "nmpc_speedup": 100.0,
     "rmse_ratio_sac_over_nmpc": 1.5,
 }
-"""The speed targets (2-core machine, one process); see :func:`evaluate_targets`."""
+"""The speed targets (2-core machine, one process); see
+[`evaluate_targets`][asap.bench.targets.evaluate_targets]."""
 
 
 def evaluate_targets(

@@ -1,9 +1,12 @@
 """One controller cycle, timed the way a real-time loop sees it.
 
-The cycle is compiled ahead of time on a packed state (as :meth:`asap.SAC.step` runs
+The cycle is compiled ahead of time on a packed state (as
+[`asap.SAC.step`][asap.controller.SAC.step] runs
 it), then called once per sample from Python on the measurements of a closed loop, each
-call timed to ``block_until_ready``. :func:`dispatch_floor` is the same call of a
-program that computes nothing; :func:`paired_overhead` times the adaptive loop against
+call timed to ``block_until_ready``. [`dispatch_floor`][asap.bench.timing.dispatch_floor] is the
+same call of a
+program that computes nothing; [`paired_overhead`][asap.bench.timing.paired_overhead] times the
+adaptive loop against
 the plain one on the same samples, in interleaved pairs.
 """
 
@@ -41,7 +44,8 @@ so that the tests check the machinery in seconds. Quick numbers are not the benc
 def packed(controller: Controller, state) -> tuple[Callable, jax.Array, StatePacker]:
     """``controller.cycle`` on a packed state: ``(vector, t, x) -> (vector, u)``.
 
-    This is what :meth:`asap.SAC.step` runs (:mod:`asap.realtime`): the state crosses
+    This is what [`asap.SAC.step`][asap.controller.SAC.step] runs
+    ([`asap.realtime`][asap.realtime]): the state crosses
     the call as one vector, so the dispatch cost does not grow with its number of
     arrays (21 for the adaptive controller).
 
@@ -63,7 +67,8 @@ def packed(controller: Controller, state) -> tuple[Callable, jax.Array, StatePac
 def compile_cycle(
     cycle: Callable, state, t, x, compiler_options: Mapping[str, Any] | None = None
 ) -> tuple[Any, float, float]:
-    """Trace, lower and compile ``cycle`` (e.g. the packed cycle of :func:`packed`) for
+    """Trace, lower and compile ``cycle`` (e.g. the packed cycle of
+    [`packed`][asap.bench.timing.packed]) for
     ``(state, t, x)``.
 
     JAX's persistent compilation cache is off meanwhile (the studies turn it on), so
@@ -76,8 +81,10 @@ def compile_cycle(
     state, t, x:
         Example arguments (their shapes and types are compiled for).
     compiler_options:
-        XLA options; default :data:`asap.compilation.COMPILER_OPTIONS`, those
-        :meth:`asap.SAC.step` compiles with, so that what is timed is what a real-time
+        XLA options; default
+        [`asap.compilation.COMPILER_OPTIONS`][asap.compilation.COMPILER_OPTIONS], those
+        [`asap.SAC.step`][asap.controller.SAC.step] compiles with, so that what is timed is what a
+        real-time
         loop runs.
 
     Returns
@@ -146,11 +153,13 @@ def time_closed_loop(
     Parameters
     ----------
     controller:
-        A controller (:class:`~asap.SAC`, :class:`~asap.AdaptiveSAC`): its ``system``,
+        A controller ([`SAC`][asap.controller.SAC], [`AdaptiveSAC`][asap.adaptive.AdaptiveSAC]): its
+        ``system``,
         ``cost``, ``ts``, ``init_state``, pure ``cycle``, and ``sac`` and ``sac_state``
         for the prediction's accuracy.
     plant:
-        The true system, integrated between cycles with :func:`asap.simulation.plant_step`
+        The true system, integrated between cycles with
+        [`asap.simulation.plant_step`][asap.simulation.plant.plant_step]
         (not timed).
     x0:
         Initial state of the loop.
@@ -161,7 +170,8 @@ def time_closed_loop(
     substeps:
         RK4 steps per sample of the plant.
     compiler_options:
-        XLA options of the cycle's compilation (default those of :func:`compile_cycle`).
+        XLA options of the cycle's compilation (default those of
+        [`compile_cycle`][asap.bench.timing.compile_cycle]).
     warmup:
         Cycles run before the timing starts.
     position:
@@ -184,7 +194,7 @@ def time_closed_loop(
         ``median_ms``, ``p95_ms``, ``min_ms``, ``mean_ms``, ``max_ms``, ``compile_s``
         (``trace_s + xla_compile_s``), ``trace_s``, ``xla_compile_s``, ``dispatch_ms``,
         ``cycles_timed``, ``diverged``, ``load_average`` and ``prediction`` (see
-        :func:`~asap.bench.accuracy.prediction_accuracy`).
+        [`prediction_accuracy`][asap.bench.accuracy.prediction_accuracy]).
     """
     if not isinstance(cycles, int | np.integer) or cycles < 1:
         raise ValueError(f"cycles must be a positive integer, got {cycles!r}")
@@ -288,16 +298,18 @@ def paired_overhead(
     Parameters
     ----------
     adaptive:
-        The adaptive controller (:class:`~asap.AdaptiveSAC`).
+        The adaptive controller ([`AdaptiveSAC`][asap.adaptive.AdaptiveSAC]).
     plain:
         Its SAC alone (``adaptive.sac``).
     replay:
-        The ``record`` of an adaptive closed loop (:func:`time_closed_loop`): its
+        The ``record`` of an adaptive closed loop
+        ([`time_closed_loop`][asap.bench.timing.time_closed_loop]): its
         measured states and the estimates used at each cycle.
     theta:
         The controllers' initial parameters (those of the recorded run).
     compiler_options:
-        XLA options of the cycles (default those of :func:`compile_cycle`).
+        XLA options of the cycles (default those of
+        [`compile_cycle`][asap.bench.timing.compile_cycle]).
     warmup:
         Samples run before the timing starts.
 

@@ -10,7 +10,8 @@ The paper uses ``a = 1`` rad/s; the pole is exposed.
 Sampling. Measurements arrive every ``ts``; the input is held over each period. The
 filters are propagated with the exact discretisation of ``eta' = -a eta + s(t)``:
 
-* ``hold="zoh"`` (this filter's default; :class:`~asap.estimation.OnlineEstimator`
+* ``hold="zoh"`` (this filter's default;
+  [`OnlineEstimator`][asap.estimation._online.OnlineEstimator]
   uses ``"foh"``): the signals are held at the start of each period,
   ``eta(t_k) = e^{-a ts} eta(t_{k-1}) + (1 - e^{-a ts}) / a * s(x_{k-1}, u_{k-1})``.
   The state-dependent signals are not really piecewise constant, so the identity

@@ -1,6 +1,7 @@
-"""Online estimation of a :class:`~asap.System`'s unknown parameters, Fig. 2.
+"""Online estimation of a [`System`][asap.system.System]'s unknown parameters, Fig. 2.
 
-:class:`OnlineEstimator` chains the derived linear parametric model, the regression
+[`OnlineEstimator`][asap.estimation._online.OnlineEstimator] chains the derived linear parametric
+model, the regression
 filters and one RLS estimator per group of rows, sample by sample, as pure functions of
 a pytree state, so that a closed loop can run it inside ``jax.lax.scan``.
 """
@@ -32,16 +33,18 @@ def _smallest_eigenvalue(s: jax.Array) -> jax.Array:
 
 
 class OnlineState(NamedTuple):
-    """State of an :class:`OnlineEstimator` (a pytree).
+    """State of an [`OnlineEstimator`][asap.estimation._online.OnlineEstimator] (a pytree).
 
     Attributes
     ----------
     rls:
         The estimator groups (one per row, or one when ``joint``) stacked into one
-        :class:`RLSState` with a leading group axis: ``theta`` ``(G, p)``, ``P``
+        [`RLSState`][asap.estimation._rls.RLSState] with a leading group axis: ``theta`` ``(G, p)``,
+        ``P``
         ``(G, p, p)``, ``eps`` ``(G, q)``, ``skipped``, ``count`` and ``resets``
         ``(G,)``, where ``p`` is the largest group's size; smaller groups are padded (see
-        :meth:`OnlineEstimator.group_estimates` and :meth:`OnlineEstimator.covariances`
+        [`OnlineEstimator.group_estimates`][asap.estimation._online.OnlineEstimator.group_estimates]
+        and [`OnlineEstimator.covariances`][asap.estimation._online.OnlineEstimator.covariances]
         for the unpadded values). One ``vmap`` then updates every group.
     filters:
         The regression filters.
@@ -83,15 +86,18 @@ class OnlineEstimator:
     parameterisation:
         Which rows and parameters, and whether rows are estimated jointly.
     rls:
-        A :class:`DiscreteRLS` or :class:`ContinuousRLS` over all ``n_unknown``
+        A [`DiscreteRLS`][asap.estimation._rls.DiscreteRLS] or
+        [`ContinuousRLS`][asap.estimation._rls.ContinuousRLS] over all ``n_unknown``
         parameters (``p0`` and ``bounds`` in the order of ``theta_U``); each group gets
         its restriction to the group's parameters.
     ts:
-        Sample period (s). Must equal ``rls.ts`` for a :class:`ContinuousRLS`.
+        Sample period (s). Must equal ``rls.ts`` for a
+        [`ContinuousRLS`][asap.estimation._rls.ContinuousRLS].
     pole:
         Filter pole ``a`` (rad/s) of ``s/(s+a)`` and ``1/(s+a)``; 1 as in the paper.
     hold:
-        ``"foh"`` (default) or ``"zoh"``, see :class:`RegressionFilter`. The closed
+        ``"foh"`` (default) or ``"zoh"``, see
+        [`RegressionFilter`][asap.estimation._filters.RegressionFilter]. The closed
         loop's states vary within a sample although its input is held, so the
         first-order hold's ``O(ts^2)`` filter error (against ``O(ts)``) is the default:
         on the cart-pendulum at ts = 0.05 s it cut the estimate bias from 2-5 % to 0.2 %.

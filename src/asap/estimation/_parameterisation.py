@@ -1,4 +1,4 @@
-"""Linear parametric models derived from a :class:`~asap.System`, eq. (11) and (27)-(29).
+"""Linear parametric models derived from a [`System`][asap.system.System], eq. (11) and (27)-(29).
 
 For dynamics linear in the unknown parameters ``theta_U``, each state equation is
 
@@ -324,9 +324,12 @@ def _analyse(system, states, inputs, thetas, candidates):
 
 
 def _check_linear(system, hess, f, rows, unknown, cols) -> None:
-    """Raise :class:`NotLinearInParametersError` unless ``d2 f_rows / d theta_U2 = 0``.
+    """Raise
+    [`NotLinearInParametersError`][asap.estimation._parameterisation.NotLinearInParametersError]
+    unless ``d2 f_rows / d theta_U2 = 0``.
 
-    ``hess`` and ``f`` come from :func:`_analyse`; ``cols`` locate ``unknown`` among its
+    ``hess`` and ``f`` come from [`_analyse`][asap.estimation._parameterisation._analyse]; ``cols``
+    locate ``unknown`` among its
     candidates. The test is exact for a linear map, whose Hessian vanishes identically.
     """
     hess = hess[:, :, list(rows)][..., cols, :][..., cols]

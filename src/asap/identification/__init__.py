@@ -6,7 +6,7 @@ The data are open-loop swimming runs of the MSU tail-actuated robotic fish (one 
 data's README). The velocity equations (33)-(35) do not involve position or yaw, so only
 ``(v1, v2, omega)`` are fitted.
 
-Two stages, both on the averaged model of :mod:`asap.models.robotic_fish`:
+Two stages, both on the averaged model of [`asap.models.robotic_fish`][asap.models.robotic_fish]:
 
 1. **Filtered-regressor least squares** (the linear parameterisation (36)-(38)): the
    states are low-passed (zero phase), ``z = s/(s+a) v`` and ``phi_f = 1/(s+a) phi``
@@ -19,9 +19,10 @@ Two stages, both on the averaged model of :mod:`asap.models.robotic_fish`:
    solver is a small Levenberg-Marquardt on normal equations built in JAX by
    forward-mode differentiation through the simulation: it can also estimate each
    run's initial state as nuisance parameters, eliminated run by run (Schur
-   complement). Bounds come from a change of variables (:func:`to_bounded`).
+   complement). Bounds come from a change of variables
+   ([`to_bounded`][asap.identification.output_error.to_bounded]).
 
-The model structures (:data:`STRUCTURES`) are the paper's (all eleven lumps from one
+The model structures (`STRUCTURES`) are the paper's (all eleven lumps from one
 physical set: seven free values, the source of the fish's defaults), the eleven free
 lumps, and candidate extensions (a linear yaw damping, a tail bias offset) reported next
 to the paper's, never used silently.
@@ -31,13 +32,13 @@ samples of a set, raw and against the measurement low-passed at 0.7 Hz (zero pha
 then normalised by the low-passed signal's std). Held-out figures come from
 leave-one-folder-out refits, each warm-started from the full fit.
 
-Modules: :mod:`~asap.identification.fish_data` (the run files),
-:mod:`~asap.identification.structures`, :mod:`~asap.identification.regression`
-(stage 1), :mod:`~asap.identification.output_error` (stage 2),
-:mod:`~asap.identification.structure_fit` (one structure with its folds),
-:mod:`~asap.identification.scoring`, :mod:`~asap.identification.report`,
-:mod:`~asap.identification.identify` (the driver) and
-:mod:`~asap.identification.online_rls` (the paper's RLS over the same runs).
+Modules: `fish_data` (the run files),
+`structures`, `regression`
+(stage 1), `output_error` (stage 2),
+`structure_fit` (one structure with its folds),
+`scoring`, `report`,
+`identify` (the driver) and
+`online_rls` (the paper's RLS over the same runs).
 """
 
 from asap.identification.fish_data import (

@@ -168,7 +168,7 @@ def load_fish_runs(data_dir: str | os.PathLike) -> list[FishRun]:
     FishDataError
         No run folders, a run folder without ``STATES`` files, a malformed file
         (column count, non-numeric or non-finite entries, a value beyond
-        :data:`PLAUSIBLE_MAGNITUDE`, too few samples, time not increasing uniformly), or
+        `PLAUSIBLE_MAGNITUDE`, too few samples, time not increasing uniformly), or
         control files contradicting the folder name. The message names the file, and
         for a bad value its line and column.
     """
@@ -288,7 +288,7 @@ class RunBatch:
 def make_batch(
     runs: Sequence[FishRun], dt: float | None = None, cutoff_hz: float = 0.7
 ) -> RunBatch:
-    """Pad ``runs`` into a :class:`RunBatch`.
+    """Pad ``runs`` into a [`RunBatch`][asap.identification.fish_data.RunBatch].
 
     The initial state of each run is the low-passed measurement at its first sample
     (never the raw sample: that carries the wobble).
@@ -300,7 +300,7 @@ def make_batch(
     dt:
         The sample step (s); default the median step of ``runs``.
     cutoff_hz:
-        Cutoff of the zero-phase low-pass (:func:`lowpass`).
+        Cutoff of the zero-phase low-pass ([`lowpass`][asap.identification.fish_data.lowpass]).
 
     Returns
     -------

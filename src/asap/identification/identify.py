@@ -1,7 +1,8 @@
 """The driver: fit the structures to the runs, score them, write the report.
 
-:func:`identify_fish` runs the two stages of the package on every requested structure
-(:mod:`~asap.identification.structure_fit`), predicts held-out folders and a validation
+[`identify_fish`][asap.identification.identify.identify_fish] runs the two stages of the package on
+every requested structure
+(`structure_fit`), predicts held-out folders and a validation
 folder, scores everything against the constant-per-run bar, and writes
 ``identification.json``, the figures and the online RLS's ``rls.json``.
 """
@@ -37,10 +38,11 @@ from asap.models.robotic_fish import OMEGA_A_DATA
 
 @dataclass(frozen=True)
 class IdentifySettings:
-    """How :func:`identify_fish` fits, scores and reports (its keyword arguments).
+    """How [`identify_fish`][asap.identification.identify.identify_fish] fits, scores and reports
+    (its keyword arguments).
 
     Raises ``ValueError`` on construction when ``structures`` is empty or names a
-    structure that :data:`~asap.identification.structures.STRUCTURES` lacks.
+    structure that `STRUCTURES` lacks.
     """
 
     structures: tuple[str, ...] = ("paper", "free", "paper+linear_yaw")
@@ -372,23 +374,24 @@ def identify_fish(
     of simulated runs, for each structure; leave-one-folder-out refits give held-out
     figures. The main arguments, used day to day, are under Parameters; the other
     arguments, rarely needed (their defaults are the study's, see
-    :class:`IdentifySettings` for each in full), under Other Parameters.
+    [`IdentifySettings`][asap.identification.identify.IdentifySettings] for each in full), under
+    Other Parameters.
 
     Parameters
     ----------
     data_dir:
         Folder of ``Amp<A>Bias<B>/STATES<k>.txt`` runs to fit (see
-        :func:`~asap.identification.fish_data.load_fish_runs`).
+        [`load_fish_runs`][asap.identification.fish_data.load_fish_runs]).
     validate_dir:
         Optional second folder of runs, only predicted with the fitted parameters; its
-        runs must be sampled at the fit runs' step (:func:`validation_batch`).
+        runs must be sampled at the fit runs' step (`validation_batch`).
     out_dir:
         Where ``identification.json``, ``rls.json`` and the figures go (``None``: write
         nothing, and run no RLS); made if need be. It is checked, and made, before the
         fit starts: a path that is a file, or a folder in which no file can be made, is
         refused at once.
     structures:
-        Which of :data:`~asap.identification.structures.STRUCTURES` to fit; the first
+        Which of `STRUCTURES` to fit; the first
         one's parameters are the result's ``params`` (``"paper"``, the study's
         structure, by default).
     folds:
@@ -417,8 +420,8 @@ def identify_fish(
         Write the figures.
     rls:
         Run the online RLS over the fit runs and write ``rls.json``
-        (:func:`~asap.identification.online_rls.fish_rls_convergence`,
-        :func:`~asap.identification.online_rls.rls_report`).
+        ([`fish_rls_convergence`][asap.identification.online_rls.fish_rls_convergence],
+        [`rls_report`][asap.identification.online_rls.rls_report]).
     rls_p0:
         ``P(0) = rls_p0 I`` of that RLS.
 
@@ -438,7 +441,7 @@ def identify_fish(
     ------
     ValueError
         ``structures`` is empty or names an unknown structure, or ``out_dir`` is not
-        and cannot be made a writable folder (:func:`asap._io.check_output_dir`).
+        and cannot be made a writable folder (`asap._io.check_output_dir`).
     FileNotFoundError
         A data folder does not exist.
     asap.identification.fish_data.FishDataError

@@ -1,10 +1,13 @@
 """The paper's online discrete RLS (15)-(17) run over the real runs, against the batch fit.
 
-:func:`fish_rls_convergence` feeds the runs, one after the other, to
-:class:`asap.estimation.OnlineEstimator` on the fish's linear parameterisation
+[`fish_rls_convergence`][asap.identification.online_rls.fish_rls_convergence] feeds the runs, one
+after the other, to
+[`asap.estimation.OnlineEstimator`][asap.estimation._online.OnlineEstimator] on the fish's linear
+parameterisation
 (36)-(38) (one RLS per velocity equation), and records how its estimates approach the
-output-error batch fit and its own least-squares target; :func:`rls_report` puts that in
-numbers (``rls.json``) and :func:`plot_rls` in a figure.
+output-error batch fit and its own least-squares target;
+[`rls_report`][asap.identification.online_rls.rls_report] puts that in
+numbers (``rls.json``) and [`plot_rls`][asap.identification.online_rls.plot_rls] in a figure.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ def fish_rls_convergence(
 ) -> dict:
     """Run the paper's discrete RLS (15)-(17) over the real runs, one after the other.
 
-    The estimator is :class:`asap.estimation.OnlineEstimator` on the robotic fish's
+    The estimator is [`asap.estimation.OnlineEstimator`][asap.estimation._online.OnlineEstimator] on
+    the robotic fish's
     linear parameterisation (36)-(38): one RLS per velocity equation (4 + 4 + 3 lumps),
     regression filters ``s/(s+a)``, ``1/(s+a)``, ``P(0) = p0 I``. The runs are fed in
     sequence, each under its constant virtual input; between runs a non-finite sample
@@ -48,10 +52,10 @@ def fish_rls_convergence(
     Parameters
     ----------
     data_dir:
-        The runs (see :func:`~asap.identification.fish_data.load_fish_runs`).
+        The runs (see [`load_fish_runs`][asap.identification.fish_data.load_fish_runs]).
     params:
         The batch (output-error) fit to compare with; default the fish's defaults,
-        :data:`asap.models.robotic_fish.FISH_LUMPED_PARAMS`.
+        `asap.models.robotic_fish.FISH_LUMPED_PARAMS`.
     theta0:
         Initial estimates; default ``0.5 * params`` (the paper's ``(1 - zeta) theta*``,
         ``zeta = 50 %``).
@@ -164,7 +168,8 @@ def rls_report(conv: dict, batch: RunBatch, problem: OutputErrorProblem) -> dict
     Parameters
     ----------
     conv:
-        :func:`fish_rls_convergence`'s result on the runs of ``batch``.
+        [`fish_rls_convergence`][asap.identification.online_rls.fish_rls_convergence]'s result on
+        the runs of ``batch``.
     batch:
         The runs.
     problem:
@@ -247,7 +252,7 @@ def plot_rls(path: Path, conv: dict) -> list[str]:
     path:
         The figure's path, without or with a suffix (PNG and SVG are written).
     conv:
-        :func:`fish_rls_convergence`'s result.
+        [`fish_rls_convergence`][asap.identification.online_rls.fish_rls_convergence]'s result.
 
     Returns
     -------

@@ -1,14 +1,17 @@
 """Output-error fit of the fish's velocity equations (33)-(35) to whole runs.
 
-Every run of a :class:`~asap.identification.fish_data.RunBatch` is simulated under its
+Every run of a [`RunBatch`][asap.identification.fish_data.RunBatch] is simulated under its
 constant virtual inputs (fixed-step RK4 at the sample step, ``lax.scan``, vmapped over
-runs, compiled once: :class:`OutputErrorProblem`), and the parameters minimise the
+runs, compiled once: [`OutputErrorProblem`][asap.identification.output_error.OutputErrorProblem]),
+and the parameters minimise the
 squared simulation error of ``(v1, v2, omega)``, each channel scaled by its pooled
-standard deviation. :func:`levenberg_marquardt` solves that problem on normal equations
+standard deviation. [`levenberg_marquardt`][asap.identification.output_error.levenberg_marquardt]
+solves that problem on normal equations
 built in JAX by forward-mode differentiation through the simulation. It can also
 estimate each run's initial state as nuisance parameters, eliminated run by run (Schur
-complement), which a dense :func:`scipy.optimize.least_squares` Jacobian (27000 x 170)
-could not afford. Bounds come from a change of variables (:func:`to_bounded`).
+complement), which a dense `scipy.optimize.least_squares` Jacobian (27000 x 170)
+could not afford. Bounds come from a change of variables
+([`to_bounded`][asap.identification.output_error.to_bounded]).
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ def simulate_velocities(
     omega_a:
         Flapping frequency (rad/s).
     d_yaw:
-        Linear yaw damping (:func:`velocity_field`).
+        Linear yaw damping ([`velocity_field`][asap.identification.output_error.velocity_field]).
 
     Returns
     -------
@@ -128,7 +131,8 @@ def to_bounded(u: jax.Array, lower: np.ndarray, upper: np.ndarray) -> jax.Array:
 
 
 def to_unbounded(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`to_bounded`; ``q`` is first moved strictly inside the box.
+    """Inverse of [`to_bounded`][asap.identification.output_error.to_bounded]; ``q`` is first moved
+    strictly inside the box.
 
     Parameters
     ----------
@@ -166,7 +170,7 @@ class FitResult:
     q:
         The structure's free values (bounded).
     u:
-        Their unbounded coordinates (:func:`to_bounded`).
+        Their unbounded coordinates ([`to_bounded`][asap.identification.output_error.to_bounded]).
     x0:
         The runs' initial states, ``(R, 3)`` (estimated or as given).
     cost:
@@ -186,9 +190,9 @@ class OutputErrorProblem:
     """The output-error problem of one batch of runs, compiled once.
 
     One instance serves every structure and fold: the functions work on the raw
-    parameter vector ``p`` (:data:`~asap.identification.structures.N_RAW`), structures
+    parameter vector ``p`` (`N_RAW`), structures
     compose their map ``u -> p`` by the chain rule on the small normal-equation
-    matrices (:meth:`maps`), per-run weights select the runs of a fold without
+    matrices (`maps`), per-run weights select the runs of a fold without
     recompiling, and the initial states ``x0 (R, 3)`` are arguments, estimated or given.
     Residuals are against the raw measurement, each channel divided by ``scale``.
 
@@ -314,7 +318,8 @@ class OutputErrorProblem:
     ) -> tuple[Callable[[jax.Array], jax.Array], Callable[[jax.Array], jax.Array]]:
         """Compiled ``u -> p`` and its Jacobian, once per structure (folds reuse them).
 
-        ``u`` is the unbounded coordinate of :func:`to_bounded`: the fits run in it.
+        ``u`` is the unbounded coordinate of
+        [`to_bounded`][asap.identification.output_error.to_bounded]: the fits run in it.
         """
         if structure.name not in self._maps:
             lo, hi = structure.lower, structure.upper
@@ -355,7 +360,8 @@ def levenberg_marquardt(
     structure:
         The model structure whose free values are fitted.
     u0:
-        Start, in the unbounded coordinates (:func:`to_unbounded`).
+        Start, in the unbounded coordinates
+        ([`to_unbounded`][asap.identification.output_error.to_unbounded]).
     x0:
         Initial states of the runs, ``(R, 3)``: the start where estimated, else held.
     weights:

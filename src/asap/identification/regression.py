@@ -4,7 +4,7 @@ The velocity equations are linear in the eleven lumps (36)-(38): ``vdot = phi(v,
 theta``. On low-passed states, ``z = s/(s+a) v`` and ``phi_f = 1/(s+a) phi`` satisfy
 ``z = phi_f^T theta`` without derivatives of the data, and ``theta`` is solved in batch
 over all runs. Noisy, filtered regressors bias that equation error, so the result only
-starts the output-error fit (:mod:`asap.identification.output_error`).
+starts the output-error fit (`asap.identification.output_error`).
 """
 
 from __future__ import annotations
@@ -101,12 +101,13 @@ def batch_least_squares(
     batch:
         The runs.
     structure:
-        A :class:`~asap.identification.structures.Structure` or its name in
-        :data:`~asap.identification.structures.STRUCTURES`.
+        A [`Structure`][asap.identification.structures.Structure] or its name in
+        `STRUCTURES`.
     omega_a:
         Flapping frequency (rad/s).
     pole:
-        Pole of the regressor filters (rad/s), see :func:`filtered_regression`.
+        Pole of the regressor filters (rad/s), see
+        [`filtered_regression`][asap.identification.regression.filtered_regression].
     sway_weight:
         Weight of the sway rows relative to the surge rows (each first normalised by
         its ``z`` spread). Sway's filtered signal is mostly tail-beat wobble and its two

@@ -46,7 +46,8 @@ def plot_runs(path: Path, batch: RunBatch, sims: dict[str, np.ndarray], title: s
     path:
         The PNG file to write.
     batch:
-        The runs (all of them up to nine, else :func:`representative_runs`).
+        The runs (all of them up to nine, else
+        [`representative_runs`][asap.identification.report.representative_runs]).
     sims:
         Simulations by label (``"simulated"``, ``"held-out"``), ``(R, N, 3)`` each.
     title:
@@ -183,7 +184,7 @@ def run_rows(batch: RunBatch, scores: SetScores, extra: SetScores | None = None)
     batch:
         The runs.
     scores:
-        Their scores (:func:`~asap.identification.scoring.score` of all runs).
+        Their scores ([`score`][asap.identification.scoring.score] of all runs).
     extra:
         Held-out scores of the same runs, added as ``heldout_<key>``.
 

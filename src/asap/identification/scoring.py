@@ -3,7 +3,7 @@
 NRMSE = RMSE(simulated - measured) / std(measured), pooled over all samples of a set,
 per channel ``(v1, v2, omega)``; the ``lp`` figures compare with the measurement
 low-passed at 0.7 Hz (zero phase) instead and divide by the low-passed signal's std.
-:func:`constant_baseline` is the bar a model must clear.
+[`constant_baseline`][asap.identification.scoring.constant_baseline] is the bar a model must clear.
 """
 
 from __future__ import annotations

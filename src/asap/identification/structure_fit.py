@@ -1,8 +1,9 @@
 """One structure fitted to a batch of runs: start, output-error fit, held-out folds.
 
 The start is the better, by simulation error, of the stage-1 least squares
-(:func:`~asap.identification.regression.batch_least_squares`) and the structure's
-fallback; the output-error fit (:func:`~asap.identification.output_error.levenberg_marquardt`)
+([`batch_least_squares`][asap.identification.regression.batch_least_squares]) and the structure's
+fallback; the output-error fit
+([`levenberg_marquardt`][asap.identification.output_error.levenberg_marquardt])
 runs from there. Held-out figures come from leave-one-folder-out refits, each
 warm-started from the full fit.
 """

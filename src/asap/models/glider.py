@@ -23,12 +23,16 @@ with ``L, D, M2`` of (24)-(26) and ``alpha = atan2(v3, v1)``. The printed (21) h
 D cos(alpha)``; with those signs the kinetic energy is not conserved and the glides
 blow up.
 
-Two forms are provided. :func:`glider_physical_dynamics` is written in the physical
-parameters (:class:`GliderParameters`). :func:`glider_dynamics` is the same model in
+Two forms are provided. [`glider_physical_dynamics`][asap.models.glider.glider_physical_dynamics] is
+written in the physical
+parameters ([`GliderParameters`][asap.models.glider.GliderParameters]).
+[`glider_dynamics`][asap.models.glider.glider_dynamics] is the same model in
 the 18 lumped parameters of the linear parameterisation (27)-(29) (see
-:data:`LUMPED_NAMES` and :data:`LUMPED_FORMULAS`): it is linear in them and affine in
+`LUMPED_NAMES` and [`LUMPED_FORMULAS`][asap.models.glider.LUMPED_FORMULAS]): it is linear in them
+and affine in
 the inputs, so the regressor of each of (27)-(29) is exactly the Jacobian of ``f``
-with respect to the parameters (:func:`glider_regressor` writes it out).
+with respect to the parameters ([`glider_regressor`][asap.models.glider.glider_regressor] writes it
+out).
 
 At rest
 -------
@@ -133,11 +137,11 @@ class GliderParameters:
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
-        """Field names, in the order of :meth:`as_array`."""
+        """Field names, in the order of `as_array`."""
         return tuple(f.name for f in dataclasses.fields(cls))
 
     def as_array(self) -> np.ndarray:
-        """The parameters as a float64 vector in the order of :meth:`names`."""
+        """The parameters as a float64 vector in the order of `names`."""
         return np.array(dataclasses.astuple(self), dtype=np.float64)
 
 
@@ -164,7 +168,8 @@ LUMPED_FORMULAS: dict[str, str] = {
     "theta35": "rho S CMa / (2 J2)",
     "theta36": "-rho S Kq2 / (2 J2)",
 }
-"""The lumped parameters of (27)-(29) as functions of :class:`GliderParameters`."""
+"""The lumped parameters of (27)-(29) as functions of
+[`GliderParameters`][asap.models.glider.GliderParameters]."""
 
 LUMPED_NAMES: tuple[str, ...] = tuple(LUMPED_FORMULAS)
 
@@ -192,9 +197,10 @@ REGRESSOR_FORMULAS: dict[str, str] = {
 
 
 def lumped_parameters(phys: GliderParameters | None = None) -> np.ndarray:
-    """The 18 lumped parameters ``theta*`` of (27)-(29), in the order of :data:`LUMPED_NAMES`.
+    """The 18 lumped parameters ``theta*`` of (27)-(29), in the order of `LUMPED_NAMES`.
 
-    Each is a ratio of physical parameters (:data:`LUMPED_FORMULAS`), positive for
+    Each is a ratio of physical parameters
+    ([`LUMPED_FORMULAS`][asap.models.glider.LUMPED_FORMULAS]), positive for
     the default glider: the sign of each term sits in the regressor, which follows the
     corrected (21)-(23). (27) as printed pairs ``theta11`` with ``-v3 w2`` although
     the printed (21) has ``+(m3 + mbar) v3 w2``; the corrected (21) agrees with (27).
@@ -270,7 +276,8 @@ def glider_regressor(x: jax.Array, u: jax.Array, speed_epsilon: float = SPEED_EP
     """The regressors ``phi`` of (27)-(29), one row per equation, ``(3, 6)``.
 
     Row ``i`` times the lumped parameters ``theta_i1 .. theta_i6`` is the
-    acceleration of (21), (22) or (23) (see :data:`REGRESSOR_FORMULAS`). The paper
+    acceleration of (21), (22) or (23) (see
+    [`REGRESSOR_FORMULAS`][asap.models.glider.REGRESSOR_FORMULAS]). The paper
     applies the filter ``1 / (s + 1)`` to these to form (27)-(29); that filtering
     belongs to the estimator.
     """
@@ -295,7 +302,8 @@ def glider_dynamics(
 ) -> jax.Array:
     """The glider in the lumped parameters, (18)-(20) and (27)-(29): ``xdot``.
 
-    Linear in ``theta`` (the 18 values of :func:`lumped_parameters`) and affine in
+    Linear in ``theta`` (the 18 values of
+    [`lumped_parameters`][asap.models.glider.lumped_parameters]) and affine in
     ``u = (rp1, m0)``.
 
     Parameters
@@ -305,7 +313,7 @@ def glider_dynamics(
     u:
         ``(2,)`` input ``(rp1, m0)`` in m and kg.
     theta:
-        ``(18,)`` lumped parameters, in the order of :data:`LUMPED_NAMES`.
+        ``(18,)`` lumped parameters, in the order of `LUMPED_NAMES`.
     speed_epsilon:
         The smoothing speed at rest (m/s), see the module notes.
     """
@@ -329,8 +337,10 @@ def glider_physical_dynamics(
     u:
         ``(2,)`` input ``(rp1, m0)`` in m and kg.
     phys:
-        A :class:`GliderParameters`, or its values as a vector in the order of
-        :meth:`GliderParameters.names` (so that a :class:`~asap.system.System` can
+        A [`GliderParameters`][asap.models.glider.GliderParameters], or its values as a vector in
+        the order of
+        [`GliderParameters.names`][asap.models.glider.GliderParameters.names] (so that a
+        [`System`][asap.system.System] can
         carry them).
     speed_epsilon:
         The smoothing speed at rest (m/s), see the module notes.
@@ -398,14 +408,15 @@ def glider(
     input_bounds=_DEFAULT_BOUNDS,
     speed_epsilon: float = SPEED_EPSILON,
 ) -> System:
-    """The glider as a :class:`~asap.system.System` in the lumped parameters (27)-(29).
+    """The glider as a [`System`][asap.system.System] in the lumped parameters (27)-(29).
 
     Parameters
     ----------
     params:
         The lumped parameters: ``None`` for those of the default
-        :class:`GliderParameters`, a :class:`GliderParameters`, or 18 values (a
-        sequence in the order of :data:`LUMPED_NAMES`, or a mapping with those keys).
+        [`GliderParameters`][asap.models.glider.GliderParameters], a
+        [`GliderParameters`][asap.models.glider.GliderParameters], or 18 values (a
+        sequence in the order of `LUMPED_NAMES`, or a mapping with those keys).
     input_bounds:
         ``(lower, upper)`` on ``(rp1, m0)``; by default ``|rp1| <= RP1_BOUND = 0.05 m``
         and ``|m0| <= M0_BOUND = 0.1 kg``.
@@ -447,11 +458,12 @@ def glider_physical(
     input_bounds=_DEFAULT_BOUNDS,
     speed_epsilon: float = SPEED_EPSILON,
 ) -> System:
-    """The glider as a :class:`~asap.system.System` in its physical parameters.
+    """The glider as a [`System`][asap.system.System] in its physical parameters.
 
     The parameter vector holds the fields of ``phys`` (default
-    :class:`GliderParameters`), named by :meth:`GliderParameters.names`; the model is
-    not linear in them. Bounds and smoothing as in :func:`glider`.
+    [`GliderParameters`][asap.models.glider.GliderParameters]), named by
+    [`GliderParameters.names`][asap.models.glider.GliderParameters.names]; the model is
+    not linear in them. Bounds and smoothing as in [`glider`][asap.models.glider.glider].
     """
     phys = GliderParameters() if phys is None else phys
     if not isinstance(phys, GliderParameters):

@@ -16,14 +16,15 @@ whole right-hand side, as in the source model (Wang & Tan 2015); the paper's pri
 it on the last term only. ``omega^2 sgn(omega)`` is written ``omega |omega|``.
 
 **Lumped parameters** (36)-(38): the eleven ``t_ij`` above, each a named function of the
-physical parameters (see :func:`lumped_from_physical`)::
+physical parameters (see [`lumped_from_physical`][asap.models.robotic_fish.lumped_from_physical])::
 
     t11 = m2 / m1        t12 = c1 / m1        t13 = c2 / m1     t14 = Kf m L^2 / (12 m1)
     t21 = m1 / m2        t22 = c1 / m2        t23 = c2 / m2     t24 = Kf m L^2 / (4 m2)
     t31 = (m1 - m2) / J3 t32 = c4 / J3        t33 = Km m L^2 c / (4 J3)
 
 The flapping frequency ``omega_a`` is kept out of the lumps: it is an argument of
-:func:`robotic_fish` (the paper's study uses ``3 pi / 2``; the real runs were recorded at
+[`robotic_fish`][asap.models.robotic_fish.robotic_fish] (the paper's study uses ``3 pi / 2``; the
+real runs were recorded at
 1 Hz, ``2 pi``), so lumps identified at one frequency carry over to another as the
 averaged model predicts (input gains scale with ``omega_a^2``). The model is linear in
 the eleven lumps, so its linear parameterisation (36)-(38) is exact.
@@ -33,14 +34,17 @@ model is written in the *virtual inputs*::
 
     w1 = alpha_a^2 (3 - 3/2 alpha_0^2 - 3/8 alpha_a^2),   w2 = alpha_a^2 alpha_0
 
-in which it is affine (and still linear in the parameters). :func:`virtual_inputs` maps
-amplitude and bias to ``w``; :func:`physical_inputs` maps a ``w`` back to an amplitude in
+in which it is affine (and still linear in the parameters).
+[`virtual_inputs`][asap.models.robotic_fish.virtual_inputs] maps
+amplitude and bias to ``w``; [`physical_inputs`][asap.models.robotic_fish.physical_inputs] maps a
+``w`` back to an amplitude in
 ``[0, 30 deg]`` and a bias in ``[-47 deg, 47 deg]``, first moving ``w`` to the closest
-reachable point (:func:`project_virtual_inputs`). :func:`virtual_input_bounds` is the
+reachable point ([`project_virtual_inputs`][asap.models.robotic_fish.project_virtual_inputs]).
+[`virtual_input_bounds`][asap.models.robotic_fish.virtual_input_bounds] is the
 box the controller saturates ``w`` to.
 
-**Default parameters** :data:`FISH_LUMPED_PARAMS`: identified from the real swimming
-runs of the MSU robotic fish, see :data:`FISH_PARAMS_PROVENANCE`.
+**Default parameters** `FISH_LUMPED_PARAMS`: identified from the real swimming
+runs of the MSU robotic fish, see `FISH_PARAMS_PROVENANCE`.
 """
 
 from __future__ import annotations
@@ -87,7 +91,7 @@ LUMPED_MEANING = {
 
 # ---------------------------------------------------------------------------- defaults
 #: Lumped parameters (36)-(38) identified from the real runs (``omega_a`` factored out;
-#: recorded at ``omega_a = 2 pi``); see :data:`FISH_PARAMS_PROVENANCE`.
+#: recorded at ``omega_a = 2 pi``); see `FISH_PARAMS_PROVENANCE`.
 FISH_LUMPED_PARAMS: dict[str, float] = {
     "theta11": 1.9989552938142128,
     "theta12": 0.5229711265345229,
@@ -102,7 +106,7 @@ FISH_LUMPED_PARAMS: dict[str, float] = {
     "theta33": 0.10865843363272322,
 }
 #: The same fit as physical combinations, ``m1`` the unit of mass and ``J3`` of inertia
-#: (see :func:`lumped_from_reduced`).
+#: (see [`lumped_from_reduced`][asap.models.robotic_fish.lumped_from_reduced]).
 FISH_REDUCED_PARAMS: dict[str, float] = {
     "m2/m1": 1.9989552938142128,
     "c1/m1": 0.5229711265345229,
@@ -149,7 +153,7 @@ def lumped_from_physical(physical: Mapping[str, float]) -> dict[str, float]:
     Parameters
     ----------
     physical:
-        A mapping with the keys of :data:`PHYSICAL_NAMES`: masses including added mass
+        A mapping with the keys of `PHYSICAL_NAMES`: masses including added mass
         ``m1`` (surge) and ``m2`` (sway), yaw inertia ``J3``, drag coefficients ``c1``,
         ``c2`` (lift-like sideslip term) and ``c4`` (yaw), the tail's force and moment
         coefficients ``Kf``, ``Km``, the mass per unit length ``m`` of water displaced by
@@ -217,7 +221,8 @@ REDUCED_NAMES = ("m2/m1", "c1/m1", "c2/m1", "KfmL2/m1", "m1/J3", "c4/J3", "KmmL2
 
 
 def reduced_from_lumped(theta: jax.Array) -> np.ndarray:
-    """Inverse of :func:`lumped_from_reduced` on its image (reads the 7 free lumps)."""
+    """Inverse of [`lumped_from_reduced`][asap.models.robotic_fish.lumped_from_reduced] on its image
+    (reads the 7 free lumps)."""
     t = np.asarray(theta, dtype=np.float64)
     r21 = t[0]
     inv_j3 = t[8] / (1.0 - r21) if abs(1.0 - r21) > 1e-12 else np.nan
@@ -251,9 +256,10 @@ def fish_velocity_field(v: jax.Array, w: jax.Array, theta: jax.Array, omega_a: f
     v:
         ``(v1, v2, omega)``.
     w:
-        Virtual inputs ``(w1, w2)``, see :func:`virtual_inputs`.
+        Virtual inputs ``(w1, w2)``, see
+        [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs].
     theta:
-        The eleven lumps ``theta11 .. theta33`` in the order of :data:`LUMPED_NAMES`.
+        The eleven lumps ``theta11 .. theta33`` in the order of `LUMPED_NAMES`.
     omega_a:
         Flapping frequency (rad/s).
     """
@@ -279,9 +285,10 @@ def fish_dynamics(x: jax.Array, w: jax.Array, theta: jax.Array, omega_a: float) 
     x:
         ``(x, y, psi, v1, v2, omega)``.
     w:
-        Virtual inputs ``(w1, w2)``, see :func:`virtual_inputs`.
+        Virtual inputs ``(w1, w2)``, see
+        [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs].
     theta:
-        The eleven lumps ``theta11 .. theta33`` in the order of :data:`LUMPED_NAMES`.
+        The eleven lumps ``theta11 .. theta33`` in the order of `LUMPED_NAMES`.
     omega_a:
         Flapping frequency (rad/s).
     """
@@ -313,7 +320,8 @@ def virtual_input_bounds(
     ``w1_max = A^2 (3 - 3/8 A^2)`` (full amplitude, no bias), ``w2_max = A^2 B`` (full
     amplitude and bias), with ``A = max_amplitude``, ``B = max_bias`` (rad). It is the
     tightest box; its corners are not reachable (full thrust needs zero bias), so a
-    saturated ``w`` still goes through :func:`project_virtual_inputs`.
+    saturated ``w`` still goes through
+    [`project_virtual_inputs`][asap.models.robotic_fish.project_virtual_inputs].
     """
     a = as_positive("max_amplitude", max_amplitude) ** 2
     b = as_positive("max_bias", max_bias)
@@ -356,7 +364,8 @@ def project_virtual_inputs(
 ) -> jax.Array:
     """The reachable virtual input closest to ``w``, keeping ``w2`` (or ``w1``) first.
 
-    The reachable set is the image of ``[0, A] x [-B, B]`` under :func:`virtual_inputs`.
+    The reachable set is the image of ``[0, A] x [-B, B]`` under
+    [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs].
     For each ``|w2| <= A^2 B`` its section at fixed ``w2`` is an interval of ``w1``
     (``w1`` increases with amplitude at fixed ``w2``), from the full-bias edge
     ``w1_lo = (|w2| / B) (3 - 3/2 B^2 - 3/8 |w2| / B)`` to the full-amplitude edge
@@ -409,10 +418,12 @@ def physical_inputs(
     """Amplitude and bias ``(alpha_a, alpha_0)`` (rad) that realise virtual inputs ``w``.
 
     ``w`` is first moved to the closest reachable point by
-    :func:`project_virtual_inputs` (by default ``w2`` clipped to its bound, then ``w1``
+    [`project_virtual_inputs`][asap.models.robotic_fish.project_virtual_inputs] (by default ``w2``
+    clipped to its bound, then ``w1``
     to the interval reachable at that ``w2``; ``priority="w1"`` the other way round),
     so the result always lies in
-    ``[0, max_amplitude] x [-max_bias, max_bias]``, and inverts :func:`virtual_inputs`
+    ``[0, max_amplitude] x [-max_bias, max_bias]``, and inverts
+    [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs]
     exactly where ``w`` is reachable. At ``w = 0`` the bias is 0. Jittable; ``w`` is
     ``(..., 2)``.
     """
@@ -434,20 +445,22 @@ def robotic_fish(
     max_bias: float = MAX_BIAS,
     name: str = "robotic_fish",
 ) -> System:
-    """The robotic fish (30)-(35) as a control-affine :class:`~asap.System`.
+    """The robotic fish (30)-(35) as a control-affine [`System`][asap.system.System].
 
     Parameters
     ----------
     params:
-        The eleven lumps (36)-(38), a mapping with the keys of :data:`LUMPED_NAMES` or a
-        sequence in that order. ``None``: :data:`FISH_LUMPED_PARAMS`, identified from the
+        The eleven lumps (36)-(38), a mapping with the keys of `LUMPED_NAMES` or a
+        sequence in that order. ``None``: `FISH_LUMPED_PARAMS`, identified from the
         real runs (recorded at ``omega_a = 2 pi``).
     omega_a:
         Flapping frequency (rad/s); the paper's study uses ``3 pi / 2``. The input gains
         are ``theta_i4 omega_a^2`` and ``theta33 omega_a^2``.
     max_amplitude, max_bias:
-        Tail limits (rad), used for the box on ``w`` (:func:`virtual_input_bounds`);
-        map a controller's ``w`` back with :func:`physical_inputs`.
+        Tail limits (rad), used for the box on ``w``
+        ([`virtual_input_bounds`][asap.models.robotic_fish.virtual_input_bounds]);
+        map a controller's ``w`` back with
+        [`physical_inputs`][asap.models.robotic_fish.physical_inputs].
     name:
         A label for results.
 

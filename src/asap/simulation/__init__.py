@@ -1,12 +1,15 @@
 """Closed-loop simulation: a controller against a plant with its own (true) parameters.
 
-:func:`simulate` runs one closed loop (timed cycle by cycle, or compiled whole);
-:func:`simulate_batch` runs many in one compiled, ``vmap``-ed program; both return
-:class:`SimulationResult`, which saves, loads, exports to CSV and plots.
+[`simulate`][asap.simulation.closed_loop.simulate] runs one closed loop (timed cycle by cycle, or
+compiled whole);
+[`simulate_batch`][asap.simulation.batch.simulate_batch] runs many in one compiled, ``vmap``-ed
+program; both return
+[`SimulationResult`][asap.simulation.result.SimulationResult], which saves, loads, exports to CSV
+and plots.
 
-Modules: :mod:`~asap.simulation.plant` (the true system over one sample),
-:mod:`~asap.simulation.closed_loop` (one run), :mod:`~asap.simulation.batch` (many) and
-:mod:`~asap.simulation.result` (what a run returns).
+Modules: [`plant`][asap.simulation.plant] (the true system over one sample),
+[`closed_loop`][asap.simulation.closed_loop] (one run), [`batch`][asap.simulation.batch] (many) and
+[`result`][asap.simulation.result] (what a run returns).
 """
 
 from asap.simulation.batch import simulate_batch

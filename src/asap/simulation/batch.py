@@ -48,7 +48,7 @@ def simulate_batch(
 
     Run ``i`` starts from ``x0s[i]`` with the controller's initial parameters
     ``thetas[i]``. The runs are batched with ``jax.vmap`` into one compiled program
-    and give the same results as :func:`simulate` with ``engine="scan"`` run by run.
+    and give the same results as `simulate` with ``engine="scan"`` run by run.
     ``cycle_time`` is the batch's wall time (compilation excluded) divided by cycles
     and runs.
 
@@ -58,7 +58,7 @@ def simulate_batch(
         The true system (its ``params`` are the true parameters), shared by the runs.
     controller:
         The controller structure the runs share (any
-        :class:`~asap.controller.Controller`).
+        [`Controller`][asap.controller.Controller]).
     x0s:
         ``(B, n)`` initial states, or one ``(n,)`` state for all runs.
     t_final:
@@ -66,9 +66,10 @@ def simulate_batch(
     thetas:
         ``(B, p)`` the controllers' initial parameters, one row per run.
     rate_limits:
-        Slow actuators, as for :func:`~asap.simulate`.
+        Slow actuators, as for [`simulate`][asap.simulation.closed_loop.simulate].
     divergence:
-        Bounds past which a run counts as diverged, as for :func:`~asap.simulate`.
+        Bounds past which a run counts as diverged, as for
+        [`simulate`][asap.simulation.closed_loop.simulate].
     progress:
         ``True`` shows a progress bar over the cycles; a callable is called with the
         number of run-cycles (cycles times runs) completed after each chunk, to drive a

@@ -4,10 +4,11 @@ The plant is integrated with RK4 on ``substeps`` steps per sampling period under
 zero-order hold of the applied control, together with the running cost, so that the
 reported tracking cost is the integral of eq. (3)'s integrand along the true motion.
 
-Actuators can be made slow with ``rate_limits`` (:func:`asap.actuators.apply_rate_limits`):
+Actuators can be made slow with ``rate_limits``
+([`asap.actuators.apply_rate_limits`][asap.actuators.apply_rate_limits]):
 the control the plant receives then moves toward the commanded one by at most
 ``rate * ts`` per sample, and the controller is told where the actuator really is
-(:meth:`~asap.controller.Controller.with_applied_control`).
+([`with_applied_control`][asap.controller.Controller.with_applied_control]).
 """
 
 from __future__ import annotations
@@ -87,7 +88,8 @@ def closed_loop_steps(
 
 
 def initial_carry(controller: Controller, state0, x0):
-    """The carry of :func:`closed_loop_steps` at the start of a run (the actuator at
+    """The carry of [`closed_loop_steps`][asap.simulation.closed_loop.closed_loop_steps] at the
+    start of a run (the actuator at
     the controller's initial control)."""
     return (state0, x0, jnp.asarray(False), jnp.asarray(controller.last_control(state0)))
 
@@ -102,7 +104,8 @@ def closed_loop(
 ):
     """The pure closed-loop map ``run(state0, x0, times) -> (xs, us, dcosts, infos, bads)``.
 
-    Jittable and vmappable over runs; see :func:`closed_loop_steps`.
+    Jittable and vmappable over runs; see
+    [`closed_loop_steps`][asap.simulation.closed_loop.closed_loop_steps].
     """
     steps = closed_loop_steps(controller, plant, cost, plant_theta, substeps, rate_limits)
 
@@ -200,8 +203,8 @@ def simulate(
     plant:
         The true system (its ``params`` are the true parameters).
     controller:
-        A :class:`~asap.SAC`, an :class:`~asap.AdaptiveSAC`, or any
-        :class:`~asap.controller.Controller`.
+        A [`SAC`][asap.controller.SAC], an [`AdaptiveSAC`][asap.adaptive.AdaptiveSAC], or any
+        [`Controller`][asap.controller.Controller].
     x0, t_final:
         Initial state and duration (s).
     theta:
@@ -217,7 +220,8 @@ def simulate(
     progress:
         Show a progress bar (loop engine).
     divergence:
-        Bounds past which the run counts as diverged (:class:`Divergence`: a state
+        Bounds past which the run counts as diverged
+        ([`Divergence`][asap.simulation.result.Divergence]: a state
         norm, a box, a tracking error); a non-finite state or control always counts,
         and stops the run.
 
@@ -283,7 +287,8 @@ def run_loop(
     """The per-sample Python loop of the ``"loop"`` engine, with timed controller calls.
 
     Returns ``(xs, us, dcosts, infos, bads, cycle_times, commands)`` as
-    :func:`closed_loop_steps` does, plus the wall time of every cycle.
+    [`closed_loop_steps`][asap.simulation.closed_loop.closed_loop_steps] does, plus the wall time of
+    every cycle.
     """
     cycle = jit(controller.cycle)
     step = jit(

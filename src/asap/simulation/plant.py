@@ -14,7 +14,8 @@ def plant_step(plant: System, cost: Cost, theta, t, x, u, ts: float, substeps: i
     """Advance the plant over one sample with ``u`` held; returns ``(x_next, cost increment)``.
 
     The same RK4 step with running cost as the controller's prediction
-    (:func:`asap.prediction.step_map`), on ``substeps`` finer steps, so that the
+    ([`asap.prediction.step_map`][asap.prediction.step_map]), on ``substeps`` finer steps, so that
+    the
     reported tracking cost is the integral of (3)'s integrand along the true motion.
     """
     dt = ts / substeps

@@ -23,7 +23,8 @@ from asap.system import System
 
 
 class ResultFileError(ValueError):
-    """A file that is not a result written by :meth:`SimulationResult.save`."""
+    """A file that is not a result written by
+    [`SimulationResult.save`][asap.simulation.result.SimulationResult.save]."""
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,7 @@ class SimulationResult:
     @property
     def diverged(self) -> bool:
         """Whether the run stopped on a non-finite state or control, or went past the
-        divergence bound it was given (:class:`Divergence`)."""
+        divergence bound it was given ([`Divergence`][asap.simulation.result.Divergence])."""
         return bool(self.meta.get("diverged", False))
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -171,14 +172,14 @@ class SimulationResult:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> SimulationResult:
-        """Load a result written by :meth:`save`.
+        """Load a result written by `save`.
 
         Raises
         ------
         FileNotFoundError
             If there is no such file.
         ResultFileError
-            If the file is not a complete result written by :meth:`save` (truncated,
+            If the file is not a complete result written by `save` (truncated,
             empty, another kind of file); the message names the path.
         """
         path = Path(path)
@@ -242,7 +243,8 @@ class SimulationResult:
         return write_atomic(path, write)
 
     def plot(self, path: str | os.PathLike | None = None):
-        """States against references and controls over time (:func:`asap.plotting.plot_result`)."""
+        """States against references and controls over time
+        ([`asap.plotting.plot_result`][asap.plotting.plot_result])."""
         return plot_result(self, path)
 
 
@@ -274,7 +276,8 @@ def build_result(
     rate_limits: np.ndarray | None = None,
     divergence: Divergence | None = None,
 ) -> SimulationResult:
-    """Assemble a :class:`SimulationResult` from the arrays of one run.
+    """Assemble a [`SimulationResult`][asap.simulation.result.SimulationResult] from the arrays of
+    one run.
 
     Parameters
     ----------
@@ -299,7 +302,8 @@ def build_result(
     rate_limits:
         The actuators' rates, recorded in ``meta`` by input name.
     divergence:
-        The bounds past which the run counts as diverged (:class:`Divergence`).
+        The bounds past which the run counts as diverged
+        ([`Divergence`][asap.simulation.result.Divergence]).
     """
     xs = np.asarray(states)
     K = xs.shape[0]

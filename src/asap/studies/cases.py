@@ -1,7 +1,7 @@
 """The runs of a parameter-error study: who starts from which parameters.
 
 A study compares three controllers on the true plant, for each initial parameter error:
-**adaptive** (:class:`~asap.AdaptiveSAC` from ``theta(0) = (1 + zeta) theta*``),
+**adaptive** ([`AdaptiveSAC`][asap.adaptive.AdaptiveSAC] from ``theta(0) = (1 + zeta) theta*``),
 **non-adaptive** (the same wrong parameters, never updated) and the **oracle** (the true
 parameters; one run, it has no error to vary). Errors are *uniform* (every parameter
 scaled by ``1 + zeta``, the paper's ``(1 +- zeta) theta*``) or *mixed* (each parameter

@@ -25,7 +25,8 @@ def default_estimator(model: System, config: StudyConfig) -> OnlineEstimator:
 
 
 def study_estimator(spec: StudySpec, config: StudyConfig) -> OnlineEstimator:
-    """The study's estimator: its own, or :func:`default_estimator` of its model."""
+    """The study's estimator: its own, or
+    [`default_estimator`][asap.studies.controllers.default_estimator] of its model."""
     if spec.estimator is not None:
         return spec.estimator(config)
     return default_estimator(spec.controller_model, config)

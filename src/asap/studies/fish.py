@@ -7,20 +7,23 @@ SAC (T = 10 s, ts = 0.2 s, ``Q_J = diag(1e4, 1e4, 0, 0, 0, 0)``, ``P_J = diag(1e
 estimates the eleven lumped parameters of the linear parameterisation (36)-(38) online,
 one discrete RLS (15)-(17) per velocity equation with ``P(0) = 1e8 I``; the comparison
 is with the non-adaptive controller that keeps its wrong parameters and with the oracle
-(see :mod:`asap.studies.runner`). The true parameters ``theta*`` are the ones identified
-from the real robot's runs (:data:`asap.models.robotic_fish.FISH_LUMPED_PARAMS`).
+(see [`asap.studies.runner`][asap.studies.runner]). The true parameters ``theta*`` are the ones
+identified
+from the real robot's runs (`asap.models.robotic_fish.FISH_LUMPED_PARAMS`).
 
-**Model and plant.** SAC plans with :func:`~asap.models.robotic_fish.robotic_fish`, the
+**Model and plant.** SAC plans with [`robotic_fish`][asap.models.robotic_fish.robotic_fish], the
 model affine in the virtual inputs ``w = (w1, w2)`` (thrust and turning factors), whose
 box bounds also contain inputs no tail can produce (a turn without thrust). The plant is
 the same equations fed with what the tail can do: ``w`` projected onto the reachable set
-(:func:`fish_input_map`, thrust first). The closed loop applies that map to each command
-(:attr:`StudySpec.input_map`): the plant receives, the estimator regresses on, and SAC's
-committed plan holds the realisable input. :func:`fish_plant` applies it as well, so a
+([`fish_input_map`][asap.studies.fish.fish_input_map], thrust first). The closed loop applies that
+map to each command
+(`StudySpec.input_map`): the plant receives, the estimator regresses on, and SAC's
+committed plan holds the realisable input. [`fish_plant`][asap.studies.fish.fish_plant] applies it
+as well, so a
 plant used on its own is never fed an unreachable input.
 
 The choices where the paper is silent, and the measurements behind them, are in
-:data:`CHOICES` (and every ``summary.md``).
+`CHOICES` (and every ``summary.md``).
 """
 
 from __future__ import annotations
@@ -80,7 +83,8 @@ SETTLE_TIME = LAP
 X0 = (0.0, 0.0, 0.0, SPEED, 0.0, YAW_RATE)
 """On the reference at (0, 0), heading along it (+x) at its speed and turning rate."""
 INPUT_PRIORITY = "w1"
-"""What the tail keeps of an unreachable command: its thrust (see :func:`fish_input_map`)."""
+"""What the tail keeps of an unreachable command: its thrust (see
+[`fish_input_map`][asap.studies.fish.fish_input_map])."""
 _W_LOWER, _W_UPPER = rf.virtual_input_bounds()
 R_SCALE = 10.0
 R_DIAG = (R_SCALE / _W_UPPER[0] ** 2, R_SCALE / _W_UPPER[1] ** 2)
@@ -195,7 +199,8 @@ def fish_model(params=None, omega_a: float = OMEGA_A) -> System:
 
 def fish_input_map(w: jnp.ndarray, priority: str = INPUT_PRIORITY) -> jnp.ndarray:
     """What the tail can do of a command ``w``: its projection onto the reachable set,
-    thrust first by default (:func:`~asap.models.robotic_fish.project_virtual_inputs`
+    thrust first by default
+    ([`project_virtual_inputs`][asap.models.robotic_fish.project_virtual_inputs]
     with ``priority="w1"``; ``"w2"``: turn first); a reachable ``w`` is unchanged."""
     return rf.project_virtual_inputs(w, priority=priority)
 
@@ -251,7 +256,7 @@ def fish_config(
 ) -> StudyConfig:
     """The study's configuration (``quick``: 60 s runs, one mixed pattern per zeta).
 
-    ``overrides``: any other :mod:`asap.studies.settings` field, by name.
+    ``overrides``: any other [`asap.studies.settings`][asap.studies.settings] field, by name.
     """
     return study_config(
         "fish",
@@ -277,10 +282,11 @@ def fish_config(
 def fish_spec(*, oracle_starts: bool = True, input_priority: str = INPUT_PRIORITY) -> StudySpec:
     """The fish, its cost, the input map, labels and the discussion of the results.
 
-    ``oracle_starts``: also run the oracle from :data:`ORACLE_STARTS` (same batch).
+    ``oracle_starts``: also run the oracle from [`ORACLE_STARTS`][asap.studies.fish.ORACLE_STARTS]
+    (same batch).
     ``input_priority``: what the tail keeps of an unreachable command, ``"w1"`` (the
     study's choice, thrust) or ``"w2"`` (the turn; to reproduce the comparison of
-    :data:`CHOICES`, e.g. ``run_study(fish_spec(input_priority="w2"), fish_config(),
+    `CHOICES`, e.g. ``run_study(fish_spec(input_priority="w2"), fish_config(),
     out)``).
     """
     choices = CHOICES
@@ -575,13 +581,14 @@ def run_fish_study(
     zetas:
         Initial relative parameter errors.
     oracle_starts:
-        Also run the oracle from :data:`ORACLE_STARTS` (in the same batch).
+        Also run the oracle from [`ORACLE_STARTS`][asap.studies.fish.ORACLE_STARTS] (in the same
+        batch).
     save_runs:
         Also save the uniform-error and oracle runs as ``.npz``.
     cache_dir:
         Folder of JAX's persistent compilation cache; ``None`` compiles afresh.
     **overrides:
-        Any other :mod:`asap.studies.settings` field, by name (e.g. ``R_diag``).
+        Any other [`asap.studies.settings`][asap.studies.settings] field, by name (e.g. ``R_diag``).
 
     Returns
     -------

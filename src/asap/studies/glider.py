@@ -4,11 +4,11 @@ Settings of the paper: second-order SAC with ``T = 3 s``, ``ts = 0.1 s``, the co
 ``J_1`` with ``Q_J = diag(1e4, 1e4, 0, 0, 0, 0)`` and ``P_J = diag(1e3, 1e3, 0, 0, 0, 0)``,
 the reference ``x_d = 0.2 t``, ``z_d = 3 sin^2(2 pi t / 200)``, and one discrete RLS
 (15)-(17) per state equation (27)-(29) with ``P(0) = 5e4 I``, started from
-``theta(0) = (1 + zeta) theta*``. The glider is :func:`asap.models.glider` (the 18
+``theta(0) = (1 + zeta) theta*``. The glider is [`asap.models.glider`][asap.models.glider] (the 18
 lumped parameters, the sign-corrected (21)-(23), Grace's parameter values).
 
 What the paper leaves open is chosen here, once, on the **oracle** (SAC with the true
-parameters) and never on the adaptive or non-adaptive results: see :data:`CHOICES`,
+parameters) and never on the adaptive or non-adaptive results: see `CHOICES`,
 which the summary repeats.
 """
 
@@ -306,7 +306,7 @@ def run_glider_study(
         Show a progress bar.
     rate_limits:
         ``(rp1 rate in m/s, m0 rate in kg/s)`` of slow actuators, or ``None`` for
-        instant ones; e.g. :data:`EXAMPLE_RATE_LIMITS`.
+        instant ones; e.g. [`EXAMPLE_RATE_LIMITS`][asap.studies.glider.EXAMPLE_RATE_LIMITS].
     duration:
         Run length in s (default 400, or 60 with ``quick``).
     zetas:
@@ -317,7 +317,7 @@ def run_glider_study(
         Folder of JAX's persistent compilation cache (a second run then compiles in
         seconds); ``None`` compiles afresh. Ignored when a cache is already configured.
     **overrides:
-        Any other :mod:`asap.studies.settings` field, by name (e.g. ``R_diag``).
+        Any other [`asap.studies.settings`][asap.studies.settings] field, by name (e.g. ``R_diag``).
 
     Returns
     -------

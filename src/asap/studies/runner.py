@@ -1,10 +1,13 @@
 """Running a parameter-error study: its batches, then its files.
 
-:func:`run_order` runs all cases of one SAC order as one compiled, batched closed loop;
-:func:`run_study` runs every order of a configuration and writes the study's outputs,
+[`run_order`][asap.studies.runner.run_order] runs all cases of one SAC order as one compiled,
+batched closed loop;
+[`run_study`][asap.studies.runner.run_study] runs every order of a configuration and writes the
+study's outputs,
 all atomically (a file is complete or absent): ``metrics.json`` (a list of runs),
 ``metrics.csv``, ``summary.md``, ``config.json``, ``timing.json``, figures in PNG and
-SVG, and the uniform-error runs as ``runs/*.npz`` (:meth:`~asap.SimulationResult.load`).
+SVG, and the uniform-error runs as ``runs/*.npz``
+([`load`][asap.simulation.result.SimulationResult.load]).
 """
 
 from __future__ import annotations
@@ -73,11 +76,13 @@ def run_order(
 
     ``cache``: a dict kept between calls with the same ``spec``, ``config`` and
     ``order``, where the controller and the compiled closed loops are kept
-    (``programs`` of :func:`~asap.simulate_batch`): later batches of the same size
-    skip building, tracing and compiling (:mod:`asap.sweep`).
+    (``programs`` of [`simulate_batch`][asap.simulation.batch.simulate_batch]): later batches of the
+    same size
+    skip building, tracing and compiling ([`asap.sweep`][asap.sweep]).
 
     The adaptive, non-adaptive and oracle runs share one program: each starts
-    :class:`~asap.AdaptiveSAC` with ``adapt`` on or off (:meth:`~asap.AdaptiveSAC.init_state`).
+    [`AdaptiveSAC`][asap.adaptive.AdaptiveSAC] with ``adapt`` on or off
+    ([`init_state`][asap.adaptive.AdaptiveSAC.init_state]).
     Compiling the closed loop costs more than simulating a quick study, so one program
     per order, not one per variant, is what keeps a study inside its time budget.
     """
@@ -133,7 +138,8 @@ def run_study(
 ) -> dict[str, Any]:
     """Run every case of ``config`` for ``spec``, write the outputs into ``out_dir``.
 
-    ``cache_dir``: see :func:`asap.compilation.enable_compilation_cache`.
+    ``cache_dir``: see
+    [`asap.compilation.enable_compilation_cache`][asap.compilation.enable_compilation_cache].
 
     Returns a dict with ``runs`` (the rows of ``metrics.json``), ``facts`` (the ratios
     of the summary, per controller), ``verdicts``, ``timing``, ``config``, ``files`` and

@@ -1,9 +1,13 @@
 """What a parameter-error study runs with: a few small settings objects, one per part.
 
-A :class:`StudyConfig` is the study's name and five groups: the controller
-(:class:`ControllerSettings`), the estimator (:class:`EstimatorSettings`), the plant
-(:class:`PlantSettings`), the grid of cases (:class:`CaseSettings`) and how the batches
-run (:class:`RunnerSettings`). Every field name is unique across the groups, so a
+A [`StudyConfig`][asap.studies.settings.StudyConfig] is the study's name and five groups: the
+controller
+([`ControllerSettings`][asap.studies.settings.ControllerSettings]), the estimator
+([`EstimatorSettings`][asap.studies.settings.EstimatorSettings]), the plant
+([`PlantSettings`][asap.studies.settings.PlantSettings]), the grid of cases
+([`CaseSettings`][asap.studies.settings.CaseSettings]) and how the batches
+run ([`RunnerSettings`][asap.studies.settings.RunnerSettings]). Every field name is unique across
+the groups, so a
 setting can be named by its field alone (``config.replace(p0=1e6)``, or ``p0 = 1e6``
 under ``[study]`` in a sweep file). ``config.json`` holds the groups as written here.
 """
@@ -21,7 +25,7 @@ from asap.compilation import COMPILER_OPTIONS
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    """The SAC controller and its cost (:class:`asap.SAC`)."""
+    """The SAC controller and its cost ([`asap.SAC`][asap.controller.SAC])."""
 
     horizon: float
     """Prediction horizon ``T`` (s)."""
@@ -49,7 +53,8 @@ class ControllerSettings:
 
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """The online estimator (:class:`asap.estimation.OnlineEstimator`)."""
+    """The online estimator
+    ([`asap.estimation.OnlineEstimator`][asap.estimation._online.OnlineEstimator])."""
 
     p0: float
     """``P(0) = p0 I`` of the discrete RLS (15)-(17)."""
@@ -105,7 +110,8 @@ class RunnerSettings:
     workers: int = field(default_factory=_default_workers)
     """Threads that simulate equal parts of each batch (default: the CPUs, at most 4)."""
     compiler_options: tuple[tuple[str, Any], ...] = tuple(COMPILER_OPTIONS.items())
-    """XLA options for the closed loop (:data:`asap.compilation.COMPILER_OPTIONS`)."""
+    """XLA options for the closed loop
+    ([`asap.compilation.COMPILER_OPTIONS`][asap.compilation.COMPILER_OPTIONS])."""
     quick: bool = False
     """Whether this is the short (CI) version of the study."""
 
@@ -117,7 +123,7 @@ GROUPS = {
     "cases": CaseSettings,
     "runner": RunnerSettings,
 }
-"""The groups of a :class:`StudyConfig`, by attribute name."""
+"""The groups of a [`StudyConfig`][asap.studies.settings.StudyConfig], by attribute name."""
 
 FIELDS: dict[str, tuple[str, dataclasses.Field]] = {
     f.name: (group, f) for group, cls in GROUPS.items() for f in dataclasses.fields(cls)

@@ -76,7 +76,8 @@ class StudySpec:
         figures, written next to the common ones; returns their file stems.
     expectation:
         Optional ``expectation(facts, controller, rows) -> (markdown, verdicts)``, the
-        paper's claim measured; default :func:`asap.studies.report.expectation_check`
+        paper's claim measured; default
+        [`asap.studies.report.expectation_check`][asap.studies.report.expectation_check]
         (the glider's, at +-50 %), titled by ``expectation_title``.
     """
 

@@ -4,28 +4,31 @@ A sweep is a grid of closed-loop runs of a parameter-error study (the glider's, 
 fish's, or any module with the studies' ``<name>_config()`` / ``<name>_spec()``):
 systems x SAC orders x variants (adaptive, non-adaptive, oracle) x initial errors
 (``zeta``, uniform and mixed-sign patterns per seed), described by a TOML file
-(:mod:`~asap.sweep.config`).
+(`config`).
 
 How it runs:
 
-* The grid is the studies' own (:mod:`~asap.sweep.grid`):
-  :func:`~asap.studies.cases.make_cases` builds the cases,
-  :func:`~asap.studies.runner.run_order` simulates a batch of them with
-  :func:`~asap.simulate_batch` (``jax.vmap``: one compiled program for every run of a
-  batch), :func:`~asap.studies.metrics.run_metrics` measures each run.
+* The grid is the studies' own (`grid`):
+  [`make_cases`][asap.studies.cases.make_cases] builds the cases,
+  [`run_order`][asap.studies.runner.run_order] simulates a batch of them with
+  [`simulate_batch`][asap.simulation.batch.simulate_batch] (``jax.vmap``: one compiled program for
+  every run of a
+  batch), [`run_metrics`][asap.studies.metrics.run_metrics] measures each run.
 * Runs are cut into batches of ``batch_size`` runs of one system and SAC order
-  (:mod:`~asap.sweep.batch`). The last batch is padded with copies of its last run
+  (`batch`). The last batch is padded with copies of its last run
   (dropped afterwards) so that every batch has the same shapes: a worker process
   traces and compiles the closed loop once per system and order and reuses it for all
-  its later batches (``programs`` of :func:`~asap.simulate_batch`); JAX's persistent
+  its later batches (``programs`` of [`simulate_batch`][asap.simulation.batch.simulate_batch]);
+  JAX's persistent
   compilation cache also spares the other processes most of the compile time.
-* Batches are tasks of a Dask cluster (``dask.distributed``, :mod:`~asap.sweep.execute`):
-  a :class:`~distributed.LocalCluster` of worker processes by default, an existing
+* Batches are tasks of a Dask cluster (``dask.distributed``, `execute`):
+  a `LocalCluster` of worker processes by default, an existing
   scheduler with ``scheduler=``, or this process alone with ``workers=0``. A scheduler
-  that does not answer within :data:`~asap.sweep.execute.SCHEDULER_TIMEOUT_S` seconds is
-  refused (:class:`~asap.sweep.execute.SchedulerError`) before anything is written.
+  that does not answer within [`SCHEDULER_TIMEOUT_S`][asap.sweep.execute.SCHEDULER_TIMEOUT_S]
+  seconds is
+  refused ([`SchedulerError`][asap.sweep.execute.SchedulerError]) before anything is written.
 * Results are written as each batch comes back, one file per run,
-  ``DIR/runs/<run_id>.json``, atomically (:mod:`~asap.sweep.store`). A sweep started
+  ``DIR/runs/<run_id>.json``, atomically (`store`). A sweep started
   again in the same DIR skips every run that has its file; the aggregate files
   (``metrics.json``, ``metrics.csv``, in the studies' format) are rebuilt from the run
   files at the end, and also when the sweep is interrupted. A run file that cannot be
@@ -44,8 +47,9 @@ than mixing or overwriting results; so is a run file of the grid made with other
 settings, and a ``settings.json`` that cannot be read.
 
 Every refusal (a bad sweep file, output folder or scheduler, or a bad argument) is a
-``ValueError`` (a :class:`~asap.sweep.config.SweepConfigError` but for the arguments of
-:func:`run_sweep`), raised before anything is written into DIR; ``asap sweep`` exits
+``ValueError`` (a [`SweepConfigError`][asap.sweep.config.SweepConfigError] but for the arguments of
+[`run_sweep`][asap.sweep.execute.run_sweep]), raised before anything is written into DIR; ``asap
+sweep`` exits
 with 0 when every run is done and ok, 1 when some failed, 2 on a refusal and 130 when
 interrupted (the same command then resumes).
 """

@@ -1,12 +1,14 @@
 """A sweep's batches: what one task holds, and what a worker does with it.
 
 The pending runs of each system and SAC order are cut into batches of one size
-(:func:`make_batches`), the last padded with copies of its last run (dropped
+([`make_batches`][asap.sweep.batch.make_batches]), the last padded with copies of its last run
+(dropped
 afterwards), so that a worker process traces and compiles the closed loop once per
 system and order and reuses it for all its later batches (``programs`` of
-:func:`~asap.simulate_batch`). :func:`run_batch` simulates one batch with
-:func:`~asap.studies.runner.run_order` and measures its runs with
-:func:`~asap.studies.metrics.run_metrics`; :func:`failed_rows` records a batch that
+[`simulate_batch`][asap.simulation.batch.simulate_batch]). [`run_batch`][asap.sweep.batch.run_batch]
+simulates one batch with
+[`run_order`][asap.studies.runner.run_order] and measures its runs with
+[`run_metrics`][asap.studies.metrics.run_metrics]; `failed_rows` records a batch that
 raised.
 """
 
@@ -78,7 +80,7 @@ def run_batch(task: BatchTask) -> dict[str, Any]:
     ------
     Exception
         Whatever the simulation raises: the caller records the batch's runs as failed
-        (:func:`failed_rows`).
+        (`failed_rows`).
     """
     enable_compilation_cache(task.cache_dir)
     spec = spec_of(task.system)

@@ -1,10 +1,14 @@
 """The sweep file: its keys, what each must be, and the ``[study]`` settings.
 
-:func:`load_sweep_config` reads a TOML file and :func:`parse_sweep_config` checks a
-parsed one into a :class:`SweepConfig`; every refusal is a :class:`SweepConfigError`
+[`load_sweep_config`][asap.sweep.config.load_sweep_config] reads a TOML file and
+[`parse_sweep_config`][asap.sweep.config.parse_sweep_config] checks a
+parsed one into a [`SweepConfig`][asap.sweep.config.SweepConfig]; every refusal is a
+[`SweepConfigError`][asap.sweep.config.SweepConfigError]
 that names the file and the key. The ``[study]`` table takes any setting of
-:mod:`asap.studies.settings` by its field name alone (``p0 = 5e4``), checked against
-the field's type, except those the sweep sets itself (:data:`SWEEP_OWNED`).
+[`asap.studies.settings`][asap.studies.settings] by its field name alone (``p0 = 5e4``), checked
+against
+the field's type, except those the sweep sets itself
+([`SWEEP_OWNED`][asap.sweep.config.SWEEP_OWNED]).
 """
 
 from __future__ import annotations
@@ -55,14 +59,15 @@ class SweepConfigError(ValueError):
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """A parsed and validated sweep file (see :data:`SWEEP_KEYS`).
+    """A parsed and validated sweep file (see [`SWEEP_KEYS`][asap.sweep.config.SWEEP_KEYS]).
 
     Attributes
     ----------
     systems:
         System references: a built-in parameter-error study's name (``"glider"``), or
         ``"pkg.mod:name"``, the module ``pkg.mod`` with ``name_config()`` and
-        ``name_spec()`` (:func:`asap.studies.registry.resolve_system`).
+        ``name_spec()``
+        ([`asap.studies.registry.resolve_system`][asap.studies.registry.resolve_system]).
     orders, variants, zetas:
         The grid's SAC orders, variants and initial errors.
     uniform:
@@ -140,7 +145,7 @@ def load_sweep_config(path: str | os.PathLike) -> SweepConfig:
         If there is no ``path``.
     SweepConfigError
         If ``path`` is a folder, not valid TOML, or not a valid sweep
-        (:func:`parse_sweep_config`).
+        ([`parse_sweep_config`][asap.sweep.config.parse_sweep_config]).
     """
     path = Path(path)
     if path.is_dir():
@@ -168,12 +173,13 @@ def _is_int(v) -> bool:
 
 def parse_sweep_config(data: Mapping[str, Any], *, source: str = "",
                        where: str = "sweep file") -> SweepConfig:
-    """Validate a sweep description (the parsed TOML) into a :class:`SweepConfig`.
+    """Validate a sweep description (the parsed TOML) into a
+    [`SweepConfig`][asap.sweep.config.SweepConfig].
 
     Parameters
     ----------
     data:
-        The keys of :data:`SWEEP_KEYS`; ``system`` is required.
+        The keys of [`SWEEP_KEYS`][asap.sweep.config.SWEEP_KEYS]; ``system`` is required.
     source:
         The TOML text, kept in the result (written into the output folder).
     where:

@@ -1,9 +1,11 @@
 """Running a sweep: its batches in this process or on a Dask cluster, then the summary.
 
-:func:`run_sweep` plans the sweep, checks the output folder and finds the runs already
+[`run_sweep`][asap.sweep.execute.run_sweep] plans the sweep, checks the output folder and finds the
+runs already
 done there, connects to the scheduler if one is given (within
-:data:`SCHEDULER_TIMEOUT_S`), and only then writes into the folder and hands the batches
-to a :class:`~distributed.LocalCluster` of worker processes (the default), to that
+[`SCHEDULER_TIMEOUT_S`][asap.sweep.execute.SCHEDULER_TIMEOUT_S]), and only then writes into the
+folder and hands the batches
+to a `LocalCluster` of worker processes (the default), to that
 scheduler or to this process alone (``workers=0``). Each batch's runs are written as it
 comes back; the aggregate files are rebuilt at the end, also when the sweep is
 interrupted.
@@ -49,8 +51,9 @@ class SchedulerError(SweepConfigError, ConnectionError):
     """The Dask scheduler given by ``scheduler=`` cannot be used (no answer in time, a bad
     address, or not a Dask scheduler); the message names its address.
 
-    A :class:`ConnectionError`, and a :class:`~asap.sweep.config.SweepConfigError` (so a
-    ``ValueError``) like every refusal of :func:`run_sweep` before anything is written:
+    A `ConnectionError`, and a [`SweepConfigError`][asap.sweep.config.SweepConfigError] (so a
+    ``ValueError``) like every refusal of [`run_sweep`][asap.sweep.execute.run_sweep] before
+    anything is written:
     the command line exits with status 2."""
 
 
@@ -138,14 +141,15 @@ def run_sweep(
     Parameters
     ----------
     sweep:
-        A :class:`~asap.sweep.config.SweepConfig`, or the path of a sweep file (TOML).
+        A [`SweepConfig`][asap.sweep.config.SweepConfig], or the path of a sweep file (TOML).
     out_dir:
         The output folder, made if need be; a folder of the same sweep (or of a smaller
         grid with the same settings) resumes it. A run file there that cannot be read as
         its run's record is not counted done: the run is computed again, its file
         replaced, and the summary's ``unreadable`` names it.
     workers:
-        Worker processes of the local Dask cluster (default :func:`default_workers`);
+        Worker processes of the local Dask cluster (default
+        [`default_workers`][asap.sweep.execute.default_workers]);
         ``0`` runs every batch in this process, without Dask.
     scheduler:
         Address of a running Dask scheduler (``tcp://host:8786``) to use instead. It is
@@ -165,7 +169,7 @@ def run_sweep(
         The command line, recorded in ``sweep.json``.
     connect_timeout:
         Seconds allowed to connect to ``scheduler`` (default
-        :data:`SCHEDULER_TIMEOUT_S`).
+        [`SCHEDULER_TIMEOUT_S`][asap.sweep.execute.SCHEDULER_TIMEOUT_S]).
 
     Returns
     -------
@@ -183,7 +187,8 @@ def run_sweep(
     ------
     SweepConfigError
         If the sweep file, the output folder, its ``settings.json`` or one of its run
-        files (made with other settings) is not usable; :class:`SchedulerError` if the
+        files (made with other settings) is not usable;
+        [`SchedulerError`][asap.sweep.execute.SchedulerError] if the
         scheduler cannot be reached. Nothing has been written then.
     """
     start = time.perf_counter()
@@ -319,7 +324,7 @@ def summary_text(summary: Mapping[str, Any], out: str | os.PathLike) -> str:
     Parameters
     ----------
     summary:
-        What :func:`run_sweep` returned.
+        What [`run_sweep`][asap.sweep.execute.run_sweep] returned.
     out:
         The output folder, for the last line.
     """

@@ -1,11 +1,15 @@
 """The grid of a sweep: each system's settings, its runs and their ids.
 
-:func:`plan_sweep` turns a :class:`~asap.sweep.config.SweepConfig` into a
-:class:`SweepPlan`: per system, the study's :class:`~asap.studies.settings.StudyConfig`
+[`plan_sweep`][asap.sweep.grid.plan_sweep] turns a [`SweepConfig`][asap.sweep.config.SweepConfig]
+into a
+[`SweepPlan`][asap.sweep.grid.SweepPlan]: per system, the study's
+[`StudyConfig`][asap.studies.settings.StudyConfig]
 with the sweep's grid, duration, rate limits and ``[study]`` settings
-(:func:`system_config`), the fingerprint of what a run's result depends on beyond its
-run id (:func:`settings_of`, :func:`settings_id`), and the runs, in the studies' order
-(:func:`grid_runs`). A run id (``glider-sac2-adaptive-z+0.5-seed3``, :func:`run_id`)
+(`system_config`), the fingerprint of what a run's result depends on beyond its
+run id (`settings_of`, [`settings_id`][asap.sweep.grid.settings_id]), and the runs, in the studies'
+order
+([`grid_runs`][asap.sweep.grid.grid_runs]). A run id (``glider-sac2-adaptive-z+0.5-seed3``,
+[`run_id`][asap.sweep.grid.run_id])
 names what varies in the grid and nothing else.
 """
 
@@ -31,7 +35,7 @@ fingerprint, so that a grid can be extended in the same folder)."""
 
 @functools.cache
 def spec_of(ref: str) -> StudySpec:
-    """The :class:`~asap.studies.spec.StudySpec` of the system ``ref``, built once per
+    """The [`StudySpec`][asap.studies.spec.StudySpec] of the system ``ref``, built once per
     process (building one traces nothing, but a worker asks for it for every batch)."""
     return system_factories(ref)[1]()
 
@@ -49,7 +53,7 @@ def system_config(sweep: SweepConfig, ref: str, spec: StudySpec | None = None) -
     ref:
         One of ``sweep.systems``.
     spec:
-        The system's spec (default :func:`spec_of`).
+        The system's spec (default [`spec_of`][asap.sweep.grid.spec_of]).
 
     Raises
     ------
@@ -87,7 +91,8 @@ def settings_of(spec: StudySpec, config: StudyConfig) -> dict[str, Any]:
     """What a run's result depends on beyond its run id (the fingerprint's content).
 
     The settings by field name, as a sweep file's ``[study]`` names them (every name is
-    unique across the groups), without :data:`GRID_FIELDS`, with the system's name and
+    unique across the groups), without [`GRID_FIELDS`][asap.sweep.grid.GRID_FIELDS], with the
+    system's name and
     true parameters.
     """
     nested = config.to_dict()
@@ -112,7 +117,7 @@ class Run:
     """One run of the grid."""
 
     run_id: str
-    """Its id (:func:`run_id`), also the name of its file."""
+    """Its id ([`run_id`][asap.sweep.grid.run_id]), also the name of its file."""
     system: str
     """The system reference of the sweep file."""
     order: int
@@ -166,9 +171,9 @@ class SweepPlan:
     specs: dict[str, StudySpec]
     """Per system reference, its spec."""
     configs: dict[str, StudyConfig]
-    """Per system reference, its study configuration (:func:`system_config`)."""
+    """Per system reference, its study configuration (`system_config`)."""
     settings: dict[str, dict[str, Any]]
-    """Per system reference, what its runs depend on (:func:`settings_of`)."""
+    """Per system reference, what its runs depend on (`settings_of`)."""
     settings_ids: dict[str, str]
     """Per system reference, the fingerprint of its settings."""
     runs: list[Run]

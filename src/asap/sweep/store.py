@@ -1,19 +1,25 @@
 """A sweep's output folder: the run files, the settings they were made with, the aggregate.
 
-Each run is a file, ``DIR/runs/<run_id>.json`` (:func:`write_run`), written atomically
+Each run is a file, ``DIR/runs/<run_id>.json`` ([`write_run`][asap.sweep.store.write_run]), written
+atomically
 as its batch comes back: a sweep started again in the same folder skips every run that
-has its file (:func:`load_done`). A run file that cannot be read as a run record (cut
+has its file ([`load_done`][asap.sweep.store.load_done]). A run file that cannot be read as a run
+record (cut
 short, garbled, hand edited) is not counted done: its run is computed again, replacing
 it, and the summary names it. ``DIR/settings.json`` records, per system, the
-fingerprint of the settings its runs were made with (:func:`check_settings`): a sweep
+fingerprint of the settings its runs were made with
+([`check_settings`][asap.sweep.store.check_settings]): a sweep
 with other settings is refused in that folder rather than mixing or overwriting
 results, and so is a run file of the grid made with other settings than the folder's.
 All of this is read and checked before the sweep writes anything. ``DIR/config.json``
-and ``DIR/sweep.toml`` say what the last sweep ran (:func:`write_config`);
+and ``DIR/sweep.toml`` say what the last sweep ran
+([`write_config`][asap.sweep.store.write_config]);
 ``metrics.json``, ``metrics.csv`` (in the studies' format) and ``sweep.json`` (the last
-sweep's status) are rebuilt from the run files (:func:`write_aggregate`): the runs of
+sweep's status) are rebuilt from the run files
+([`write_aggregate`][asap.sweep.store.write_aggregate]): the runs of
 the sweep's grid, then those of earlier grids made with the same settings
-(:func:`earlier_runs`), so that a smaller grid run in the folder does not hide the runs
+([`earlier_runs`][asap.sweep.store.earlier_runs]), so that a smaller grid run in the folder does not
+hide the runs
 of a larger one.
 """
 
@@ -42,7 +48,7 @@ def check_output_folder(out: str | os.PathLike) -> Path:
     ------
     SweepConfigError
         If ``out`` or the nearest of its parents that exists is not a folder, or no file
-        can be made in it (the message names it; :func:`asap._io.check_output_dir`).
+        can be made in it (the message names it; `asap._io.check_output_dir`).
     """
     try:
         return check_output_dir(out, "output folder")
@@ -97,7 +103,8 @@ def check_settings(out: Path, plan: SweepPlan) -> dict[str, Any] | None:
     -------
     dict or None
         The content ``settings.json`` must have for this sweep (the folder's, with the
-        plan's new systems added: :func:`write_settings`), or ``None`` if it has it.
+        plan's new systems added: [`write_settings`][asap.sweep.store.write_settings]), or ``None``
+        if it has it.
 
     Raises
     ------
@@ -132,7 +139,8 @@ def check_settings(out: Path, plan: SweepPlan) -> dict[str, Any] | None:
 
 
 def write_settings(out: Path, stored: dict[str, Any]) -> None:
-    """Write ``settings.json`` (what :func:`check_settings` returned)."""
+    """Write ``settings.json`` (what [`check_settings`][asap.sweep.store.check_settings]
+    returned)."""
     write_json(out / "settings.json", stored)
 
 
