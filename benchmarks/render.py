@@ -74,6 +74,11 @@ def provenance(machine: dict, what: str) -> str:
     return f"*{what}: {date}, commit `{commit}`, {cpus} × {model}{load_text}.*"
 
 
+def upright(run: dict) -> str:
+    """When a swing-up stays upright for good from, or ``never``."""
+    return "never" if run["upright_from_s"] is None else f"{run['upright_from_s']:.2f} s"
+
+
 def table(head: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
@@ -158,8 +163,7 @@ def cart_pendulum_table() -> str:
     data = load("cart-pendulum/metrics.json")
     body = []
     for r in data["runs"]:
-        up = "never" if r["upright_from_s"] is None else f"{r['upright_from_s']:.2f} s"
-        body.append([f"asap SAC, order {r['order']}", f"{r['tracking_cost']:.0f}", up,
+        body.append([f"asap SAC, order {r['order']}", f"{r['tracking_cost']:.0f}", upright(r),
                      num(r["upright_last_2s"]), f"{r['max_cart_position_m']:.2f} m",
                      ms(r["cycle_ms_median"])])
     ref = data["saclib_reference"]
@@ -273,8 +277,7 @@ def headline() -> str:
     cart = load("cart-pendulum/metrics.json")
     cart_rows = []
     for r in cart["runs"]:
-        up = "never" if r["upright_from_s"] is None else f"{r['upright_from_s']:.2f} s"
-        cart_rows.append([f"asap, order {r['order']}", f"{r['tracking_cost']:.0f}", up,
+        cart_rows.append([f"asap, order {r['order']}", f"{r['tracking_cost']:.0f}", upright(r),
                           ms(r["cycle_ms_median"])])
     ref = cart["saclib_reference"]
     cart_rows.append(["saclib (C++, first order)", f"{ref['tracking_cost']:.0f}",

@@ -41,3 +41,4 @@ def coupled_cost():
     return asap.QuadraticTrackingCost(
         np.diag([3.0, 1.0, 2.0]), np.diag([2.0, 0.5, 1.0]), reference
     )
+

@@ -19,6 +19,7 @@ from asap import identification as ident
 from asap._io import write_json
 from asap.cli import main
 from asap.integrators import integrate
+from folders import read_only_folder
 
 # the module, not the factory function that asap.models re-exports under its name
 rf = importlib.import_module("asap.models.robotic_fish")
@@ -399,18 +400,6 @@ def test_an_absurd_value_on_the_command_line(tmp_path, no_fit, capfd):
     assert not out.exists()  # nothing made for data that are refused
 
 
-def _read_only_folder(tmp_path):
-    folder = tmp_path / "read-only"
-    folder.mkdir()
-    folder.chmod(0o555)
-    try:
-        (folder / "probe").touch()
-    except PermissionError:
-        return folder
-    folder.chmod(0o755)
-    pytest.skip("this user writes in read-only folders (the superuser)")
-
-
 @pytest.mark.parametrize("where", ["a file", "under a file", "under /proc", "read-only"])
 def test_an_unusable_output_folder_is_refused_before_the_fit(tmp_path, no_fit, capsys, where):
     (tmp_path / "data").mkdir()
@@ -423,7 +412,7 @@ def test_an_unusable_output_folder_is_refused_before_the_fit(tmp_path, no_fit, c
         "a file": taken,
         "under a file": taken / "fish",
         "under /proc": Path("/proc/asap-identify-out"),  # not even root makes a folder there
-    }.get(where) or _read_only_folder(tmp_path) / "fish"
+    }.get(where) or read_only_folder(tmp_path) / "fish"
     try:
         with pytest.raises(ValueError, match=re.escape(repr(str(out)))):
             ident.identify_fish(data, out_dir=out, progress=False)

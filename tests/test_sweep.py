@@ -48,6 +48,7 @@ from asap.sweep import (
     run_sweep,
     summary_text,
 )
+from folders import read_only_folder
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sweep.toml"
 TOY = f"{__name__}:toy"
@@ -630,18 +631,6 @@ def test_a_corrupted_settings_file_is_refused_naming_it(tmp_path, monkeypatch, r
     assert seen == [] and folder_state(out) == before
 
 
-def _read_only_folder(tmp_path: Path) -> Path:
-    folder = tmp_path / "read-only"
-    folder.mkdir()
-    folder.chmod(0o555)
-    try:
-        (folder / "probe").touch()
-    except PermissionError:
-        return folder
-    folder.chmod(0o755)
-    pytest.skip("this user writes in read-only folders (the superuser)")
-
-
 @pytest.mark.parametrize("where", ["read-only folder", "under /proc"])
 def test_an_output_folder_that_cannot_be_written_is_refused(tmp_path, monkeypatch, capsys,
                                                             where):
@@ -650,7 +639,7 @@ def test_an_output_folder_that_cannot_be_written_is_refused(tmp_path, monkeypatc
             pytest.skip("no /proc")
         out = Path("/proc/asap-sweep-out")  # no folder can be made there, not even by root
     else:
-        out = _read_only_folder(tmp_path) / "sweep"
+        out = read_only_folder(tmp_path) / "sweep"
     seen = count_batches(monkeypatch)
     try:
         with pytest.raises(SweepConfigError, match=re.escape(repr(str(out)))):

@@ -6,9 +6,8 @@ sample ([`apply_rate_limits`][asap.actuators.apply_rate_limits]);
 [`asap.simulate`][asap.simulation.closed_loop.simulate] applies it with
 ``rate_limits=`` and tells the controller where the actuator really is
 ([`asap.SAC.with_applied_control`][asap.controller.SAC.with_applied_control]), which is what an
-estimator must regress on.
-An input map of the controller itself (what the plant can realise of a command at all)
-is [`asap.SAC`][asap.controller.SAC]'s ``input_map``.
+estimator must regress on. An input map of the controller itself (what the plant can realise of a
+command at all) is [`asap.SAC`][asap.controller.SAC]'s ``input_map``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
 """The indirect adaptive loop of Fig. 2: estimates feed the controller every cycle.
 
 At each sample an [`OnlineEstimator`][asap.estimation._online.OnlineEstimator] processes the
-measured
-state and the input held over the last period; its estimate becomes the parameter
+measured state and the input held over the last period; its estimate becomes the parameter
 vector the SAC controller predicts with, eqs. (2)-(3), and synthesises with, eq. (10),
 in the same cycle (certainty equivalence).
 
@@ -62,8 +61,7 @@ class AdaptiveSAC(RealtimeMixin):
         A [`SAC`][asap.controller.SAC] whose model is linear in the estimated parameters.
     estimator:
         An [`OnlineEstimator`][asap.estimation._online.OnlineEstimator] for the same system and
-        sampling
-        period.
+        sampling period.
     """
 
     def __init__(self, controller: SAC, estimator: OnlineEstimator) -> None:

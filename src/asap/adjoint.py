@@ -40,9 +40,8 @@ compiles far faster than the same derivative nested through four stages.
 The two parts of ``E`` are differentiated apart: ``dl/dx`` by one reverse pass and
 ``d2l/dx2`` (weighted by ``lambda_i[n] = dt b_i``) by a Hessian of ``l``, and ``f`` only
 along the states it reads ([`asap.System.states_read`][asap.system.System.states_read], from the
-structure of the
-model's code): a column of ``df/dx``, and a row and column of ``d2/dX2 lambda^T f``, of
-a state ``f`` never reads are zero everywhere. The studies' glider and fish read 4 of
+structure of the model's code): a column of ``df/dx``, and a row and column of ``d2/dX2 lambda^T
+f``, of a state ``f`` never reads are zero everywhere. The studies' glider and fish read 4 of
 their 6 states (not their position), which takes a third of the tangents out of both
 derivative passes, with the same numbers. The sequential sweeps are one
 matrix-vector, respectively two matrix-matrix products per step. All small products
@@ -85,9 +84,8 @@ def adjoints(
     ``controls[k]`` the nominal control held over step ``k``; ``stages`` are the RK4
     stage points of each step, ``(N, 4, n)``, as the prediction computed them
     ([`asap.prediction.rollout_costs`][asap.prediction.rollout_costs]), recomputed from ``xs`` if
-    not given. Returns
-    ``(rho, omega)``, ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None`` for
-    first order).
+    not given. Returns ``(rho, omega)``, ``(N + 1, n)`` and ``(N + 1, n, n)`` (``omega`` is ``None``
+    for first order).
     """
     dt = times[1] - times[0]
     steps, n = xs.shape[0] - 1, xs.shape[1]

@@ -200,8 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``asap`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit
     status ([`EXIT_OK`][asap.cli.EXIT_OK], [`EXIT_FAILED_RUNS`][asap.cli.EXIT_FAILED_RUNS],
-    [`EXIT_INPUT`][asap.cli.EXIT_INPUT],
-    [`EXIT_INTERRUPTED`][asap.cli.EXIT_INTERRUPTED])."""
+    [`EXIT_INPUT`][asap.cli.EXIT_INPUT], [`EXIT_INTERRUPTED`][asap.cli.EXIT_INTERRUPTED])."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -18,8 +18,7 @@ the figures):
 
 [`jit`][asap.compilation.jit] is ``jax.jit`` with these options; every compiled controller program
 ([`asap.SAC.plan`][asap.controller.SAC.plan], [`asap.SAC.step`][asap.controller.SAC.step],
-closed-loop simulation, the studies
-and the benchmark) goes through it or passes
+closed-loop simulation, the studies and the benchmark) goes through it or passes
 [`COMPILER_OPTIONS`][asap.compilation.COMPILER_OPTIONS]. The options
 are XLA debug options that other backends ignore.
 
@@ -31,19 +30,17 @@ once, when JAX starts its CPU backend (the first computation of a process):
   kernel per iteration. A cycle's prediction and candidate loops are a few tens of
   KiB, so each of their ~20 kernels per step paid that dispatch.
   [`enable_single_kernel_loops`][asap.compilation.enable_single_kernel_loops] raises the limit to
-  [`SMALL_LOOP_BYTES`][asap.compilation.SMALL_LOOP_BYTES]
-  through ``XLA_FLAGS``; ``import asap`` calls it, so it is in effect whenever asap is
-  imported before the process's first JAX computation (measured: the second-order
-  glider cycle 0.66 -> 0.54 ms, one core). Set ``ASAP_KEEP_XLA_FLAGS=1`` to leave
-  ``XLA_FLAGS`` alone; an ``XLA_FLAGS`` that already sets
+  [`SMALL_LOOP_BYTES`][asap.compilation.SMALL_LOOP_BYTES] through ``XLA_FLAGS``; ``import asap``
+  calls it, so it is in effect whenever asap is imported before the process's first JAX computation
+  (measured: the second-order glider cycle 0.66 -> 0.54 ms, one core). Set ``ASAP_KEEP_XLA_FLAGS=1``
+  to leave ``XLA_FLAGS`` alone; an ``XLA_FLAGS`` that already sets
   ``xla_backend_extra_options`` is left alone too.
 * **the CPU thread pool.** XLA runs the independent kernels of a program on a pool of
   one thread per core, and a cycle's many small kernels then pass between threads
   (and cores) at a cost above their work: the same cycle takes 0.52 ms with one
   thread and 0.58-0.62 ms with two. A process that runs one real-time loop should
   call [`configure_cpu`][asap.compilation.configure_cpu] with ``threads=1`` first; a process that
-  runs batched
-  simulations on several threads (the studies) should not, since its threads' programs
+  runs batched simulations on several threads (the studies) should not, since its threads' programs
   would then queue for the one pool thread. ``asap bench`` times the cycles with one
   thread (``--threads``).
 * **synchronous dispatch.** JAX hands each CPU computation to a runtime thread and

@@ -23,8 +23,7 @@ The needle is applied on ``[tau, tau + lambda]`` (it starts at ``tau``) because 
 the placement for which (8) is the second derivative of the cost (paper notes).
 Durations are whole numbers of samples and actions start on sample boundaries, so the
 control over a sampling interval is one value: what [`SAC.step`][asap.controller.SAC.step] returns
-is exactly
-what the prediction assumed for that interval. Committing actions, rather than
+is exactly what the prediction assumed for that interval. Committing actions, rather than
 discarding those that start later than the current sample, is what lets a short
 horizon place a push at the right phase of a swing (without it neither order swings
 the cart-pendulum up).

@@ -1,8 +1,7 @@
 """Costs of eq. (3): ``J = int l(x, t) dt + m(x(t_f))``.
 
 A cost is a pair of plain JAX functions. [`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost]
-is the tracking
-cost of the paper's studies, ``l = 1/2 e^T Q e``, ``m = 1/2 e^T P e`` with
+is the tracking cost of the paper's studies, ``l = 1/2 e^T Q e``, ``m = 1/2 e^T P e`` with
 ``e = x - x_d(t)`` (angles optionally wrapped to (-pi, pi]).
 """
 

@@ -9,9 +9,9 @@ derivative for that placement, see the paper notes),
 Because ``f = g + h u`` is affine in ``u``, (8) is a quadratic function of ``u``. Its
 Hessian is ``Gamma`` and minus its gradient at ``u = 0`` is ``Delta`` of eq. (10).
 [`insertion_hessian`][asap.insertion.insertion_hessian] evaluates (8) as printed;
-[`local_model`][asap.insertion.local_model] writes it as
-that quadratic, from the derivation in its docstring, and the tests check the two
-against each other (and the printed closed form of (10) against both).
+[`local_model`][asap.insertion.local_model] writes it as that quadratic, from the derivation in its
+docstring, and the tests check the two against each other (and the printed closed form of (10)
+against both).
 """
 
 from __future__ import annotations
@@ -159,8 +159,7 @@ def symmetric_solve(M: jax.Array, b: jax.Array) -> jax.Array:
     """``M^-1 b`` for a symmetric positive definite ``M``.
 
     Closed forms for one and two inputs, as in [`symmetric_eigen`][asap.insertion.symmetric_eigen]:
-    a LAPACK
-    factorisation is a library call per use, which costs more than the arithmetic.
+    a LAPACK factorisation is a library call per use, which costs more than the arithmetic.
     """
     m = M.shape[0]
     if m == 1:

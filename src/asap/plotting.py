@@ -2,10 +2,8 @@
 
 [`plot_result`][asap.plotting.plot_result] is what
 [`asap.SimulationResult.plot`][asap.simulation.result.SimulationResult.plot] draws: every state
-against
-its reference and every control over time. [`save_figure`][asap.plotting.save_figure] writes a
-figure as PNG
-and SVG atomically (a figure file is complete or absent), which the studies use.
+against its reference and every control over time. [`save_figure`][asap.plotting.save_figure] writes
+a figure as PNG and SVG atomically (a figure file is complete or absent), which the studies use.
 """
 
 from __future__ import annotations

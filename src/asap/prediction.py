@@ -1,9 +1,8 @@
 """Prediction, eqs. (2)-(3): the trajectory and the cost under a piecewise-constant control.
 
 The state and the running cost are integrated together with RK4
-([`step_map`][asap.prediction.step_map]), so
-that the cost has the prediction's accuracy; the adjoints ([`asap.adjoint`][asap.adjoint]) are the
-exact derivatives of this discrete prediction.
+([`step_map`][asap.prediction.step_map]), so that the cost has the prediction's accuracy; the
+adjoints ([`asap.adjoint`][asap.adjoint]) are the exact derivatives of this discrete prediction.
 """
 
 from __future__ import annotations
@@ -33,9 +32,8 @@ def step_map(
 
     With ``with_stages``, also the four stage points of the step, ``(4, n)``, which
     [`asap.adjoint.adjoints`][asap.adjoint.adjoints] differentiates at. ``loop_stages`` runs the
-    four stages as a loop
-    ([`asap.integrators.rk4_stages`][asap.integrators.rk4_stages]), which the nominal prediction
-    does.
+    four stages as a loop ([`asap.integrators.rk4_stages`][asap.integrators.rk4_stages]), which the
+    nominal prediction does.
     """
     field = extended_field(system, cost, theta)
 
@@ -78,8 +76,7 @@ def rollout_costs(system, cost, theta, t0, x0, controls, dt, with_stages: bool =
     also the RK4 stage points of every step, ``(N, 4, n)``, for
     [`asap.adjoint.adjoints`][asap.adjoint.adjoints]. The stages of a step run as a loop
     ([`asap.integrators.rk4_stages`][asap.integrators.rk4_stages]), so the prediction compiles one
-    copy of the
-    model rather than four.
+    copy of the model rather than four.
     """
     step = step_map(system, cost, theta, dt, with_stages=True, loop_stages=True)
 

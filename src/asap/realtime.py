@@ -5,8 +5,7 @@ committed controls, the estimates, covariances and filter states). Every leaf pa
 into and out of a compiled function costs a fixed dispatch time, on this kind of
 machine about as much as the estimator's arithmetic; with twenty leaves the call cost
 more than the cycle's work. [`StatePacker`][asap.realtime.StatePacker] keeps the state between calls
-as
-**one** float64 vector, unpacked and repacked inside the compiled cycle, so a call
+as **one** float64 vector, unpacked and repacked inside the compiled cycle, so a call
 passes three arrays in and two out whatever the state holds.
 """
 

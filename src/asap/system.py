@@ -1,10 +1,9 @@
 """Control-affine models, eq. (1): ``xdot = f(x, u, theta) = g(x, theta) + h(x, theta) u``.
 
 A user writes ``dynamics(x, u, theta) -> xdot`` as a plain JAX function;
-[`System`][asap.system.System]
-derives the drift ``g``, the input matrix ``h`` and every derivative the controllers need
-by automatic differentiation, and checks on sample points that the model really is
-affine in ``u`` (second-order SAC, eq. (10), is derived for that class only).
+[`System`][asap.system.System] derives the drift ``g``, the input matrix ``h`` and every derivative
+the controllers need by automatic differentiation, and checks on sample points that the model really
+is affine in ``u`` (second-order SAC, eq. (10), is derived for that class only).
 """
 
 from __future__ import annotations

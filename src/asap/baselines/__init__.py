@@ -1,8 +1,7 @@
 """Baselines to compare single-action control against.
 
 * [`NMPC`][asap.baselines.nmpc.NMPC]: nonlinear model predictive control with CasADi and IPOPT (RK4
-  multiple
-  shooting, warm-started, optional input rate constraints, the model parameters as a
+  multiple shooting, warm-started, optional input rate constraints, the model parameters as a
   solver parameter so that a certainty-equivalent adaptive variant needs no rebuild).
 * [`run_nmpc`][asap.baselines.nmpc.run_nmpc]: its closed loop, with the plant integration of
   [`asap.simulate`][asap.simulation.closed_loop.simulate], returning a

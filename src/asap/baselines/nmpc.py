@@ -17,8 +17,7 @@ warm-started from the previous solution shifted by one interval.
 The measured state, the model parameters ``theta``, the reference on the grid and the
 previous control are parameters of one NLP built once, so that the certainty-equivalent
 adaptive variant ([`run_nmpc`][asap.baselines.nmpc.run_nmpc] with an ``estimator``) passes new
-estimates each
-sample without rebuilding anything.
+estimates each sample without rebuilding anything.
 
 The model must be available as CasADi expressions.
 [`glider_dynamics_casadi`][asap.baselines.nmpc.glider_dynamics_casadi] is
@@ -27,10 +26,8 @@ the CasADi transcription of
 parameters), term for term (the regressor of (27)-(29) times ``theta``, the same
 smoothing at rest); the tests check the two agree to 1e-12 on random states, inputs
 and parameters. A [`System`][asap.system.System] built by [`asap.models.glider`][asap.models.glider]
-is
-recognised ([`casadi_dynamics`][asap.baselines.nmpc.casadi_dynamics]); any other model is passed as
-a callable
-``f(x, u, theta)`` on CasADi symbols with its dimensions.
+is recognised ([`casadi_dynamics`][asap.baselines.nmpc.casadi_dynamics]); any other model is passed
+as a callable ``f(x, u, theta)`` on CasADi symbols with its dimensions.
 """
 
 from __future__ import annotations
@@ -102,9 +99,8 @@ def glider_dynamics_casadi(x, u, theta, speed_epsilon: float = SPEED_EPSILON):
     """The glider in the lumped parameters as CasADi expressions, ``(6, 1)``.
 
     A transcription of [`asap.models.glider.glider_dynamics`][asap.models.glider.glider_dynamics]
-    and
-    [`glider_regressor`][asap.models.glider.glider_regressor], line for line: the same kinematics
-    (18)-(20), the same regressor rows of (27)-(29) (``V v3 = V^2 sin(alpha)``...) and
+    and [`glider_regressor`][asap.models.glider.glider_regressor], line for line: the same
+    kinematics (18)-(20), the same regressor rows of (27)-(29) (``V v3 = V^2 sin(alpha)``...) and
     the same smoothing ``V_eps``, ``alpha_eps`` at rest (both branches of the
     half-angle denominator are finite, as in the JAX model, so IPOPT's derivatives
     through ``if_else`` stay finite).
@@ -147,8 +143,7 @@ def casadi_dynamics(system: System) -> CasadiDynamics:
     """The CasADi form of a [`System`][asap.system.System]'s dynamics, where asap has one.
 
     Recognises [`asap.models.glider`][asap.models.glider] (also with a non-default
-    ``speed_epsilon``,
-    which it carries as a ``functools.partial``).
+    ``speed_epsilon``, which it carries as a ``functools.partial``).
 
     Raises
     ------
@@ -220,13 +215,11 @@ class NMPC:
     model:
         A [`System`][asap.system.System] with a known CasADi transcription (see
         [`casadi_dynamics`][asap.baselines.nmpc.casadi_dynamics]; its bounds, names and parameters
-        are the defaults), or
-        a callable ``f(x, u, theta) -> xdot`` on CasADi column vectors, with
+        are the defaults), or a callable ``f(x, u, theta) -> xdot`` on CasADi column vectors, with
         ``n_states``, ``n_inputs`` and ``n_params``.
     cost:
         A [`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost]: its ``Q``, ``P``, reference
-        and
-        angle states define the tracking part of the objective (the module notes).
+        and angle states define the tracking part of the objective (the module notes).
     horizon, ts:
         Prediction horizon and sample period (s); ``N = round(horizon / ts)`` shooting
         intervals, ``horizon`` must be a multiple of ``ts``.
@@ -257,9 +250,8 @@ class NMPC:
         ``warm_start_init_point`` and a small initial barrier ``mu_init = 1e-5``
         (on the glider it halves IPOPT's iterations against ``"primal"``); a second
         IPOPT instance with IPOPT's defaults solves cold (the first solve, after
-        `reset` or a failure).
-        ``"primal"``: the shifted states and controls only, IPOPT's default barrier.
-        ``"none"``: every solve starts from the previous control held over the horizon
+        `reset` or a failure). ``"primal"``: the shifted states and controls only, IPOPT's default
+        barrier. ``"none"``: every solve starts from the previous control held over the horizon
         and the trajectory it produces.
     """
 
@@ -637,9 +629,9 @@ def run_nmpc(
     -------
     SimulationResult
         As [`asap.simulate`][asap.simulation.closed_loop.simulate]'s "loop" engine:
-        ``cycle_time[k]`` is the wall time of
-        sample ``k``'s estimator update and NMPC solve; ``info`` holds the fields of
-        [`NMPCInfo`][asap.baselines.nmpc.NMPCInfo], and ``commanded_control`` with ``rate_limits``.
+        ``cycle_time[k]`` is the wall time of sample ``k``'s estimator update and NMPC solve;
+        ``info`` holds the fields of [`NMPCInfo`][asap.baselines.nmpc.NMPCInfo], and
+        ``commanded_control`` with ``rate_limits``.
     """
     if not isinstance(plant, System):
         raise TypeError(f"plant must be an asap.System, got {type(plant).__name__}")

@@ -18,8 +18,7 @@ What is measured, and how:
   in a process where other programs may already have been compiled (as in a study).
 * **Prediction accuracy** each cycle runs at: the controller's predicted trajectory (its
   RK4 [`asap.prediction.rollout`][asap.prediction.rollout] with its own ``dt``) against the same
-  rollout on a
-  64 times finer grid, under the controls it has committed, at a state of the timed
+  rollout on a 64 times finer grid, under the controls it has committed, at a state of the timed
   closed loop (its middle sample) (`asap.bench.accuracy`).
 * **Growth with the horizon**: the same configuration at several horizons, with a
   least-squares line ``median_ms = a + b N`` over the horizon steps ``N``

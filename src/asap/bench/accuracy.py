@@ -2,8 +2,7 @@
 
 SAC predicts with RK4 at its own step ``dt``; the reference is the same rollout on a
 grid [`FINE_FACTOR`][asap.bench.accuracy.FINE_FACTOR] times finer, under the same controls, so that
-the difference
-is the prediction's integration error alone.
+the difference is the prediction's integration error alone.
 """
 
 from __future__ import annotations
@@ -41,8 +40,7 @@ def prediction_accuracy(
     """Integration error of the predicted trajectory over the horizon.
 
     The prediction is [`asap.prediction.rollout`][asap.prediction.rollout] with step ``dt`` under
-    ``controls``
-    ``(N, m)`` (each held over its step), the reference the same rollout with step
+    ``controls`` ``(N, m)`` (each held over its step), the reference the same rollout with step
     ``dt / fine`` (each control held over ``fine`` steps), compared on the coarse grid.
     Both are one program: one compilation, not two.
 

@@ -2,9 +2,8 @@
 
 A configuration is a system (its study's spec and settings, from
 [`asap.studies.registry`][asap.studies.registry]), a SAC order, adaptive or not, and a horizon. Each
-is
-timed with [`time_closed_loop`][asap.bench.timing.time_closed_loop] on the study's plant, from the
-study's initial state, with the true parameters.
+is timed with [`time_closed_loop`][asap.bench.timing.time_closed_loop] on the study's plant, from
+the study's initial state, with the true parameters.
 """
 
 from __future__ import annotations
@@ -120,8 +119,8 @@ def measure_configurations(
     -------
     list of dict
         One [`cycle_row`][asap.bench.configurations.cycle_row] per configuration, with
-        ``measurements`` (``"closed
-        loop"`` or ``"replayed from the adaptive run"``) and ``compiler_options``.
+        ``measurements`` (``"closed loop"`` or ``"replayed from the adaptive run"``) and
+        ``compiler_options``.
     """
     config = bench.config if horizon is None else bench.config.replace(horizon=float(horizon))
     options = {**dict(config.runner.compiler_options), **dict(extra_compiler_options or {})}

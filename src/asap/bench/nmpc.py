@@ -75,16 +75,14 @@ def run_baseline(
     """NMPC (CasADi/IPOPT) and second-order SAC side by side on the glider.
 
     Same plant ([`asap.models.glider`][asap.models.glider], RK4 with 10 substeps per sample),
-    horizon
-    (3 s), sample (0.1 s), tracking cost (the study's ``Q``, ``P`` and reference), input
+    horizon (3 s), sample (0.1 s), tracking cost (the study's ``Q``, ``P`` and reference), input
     bounds and initial state, in this process, one scenario after the other (see
     [`BASELINE_SCENARIOS`][asap.bench.nmpc.BASELINE_SCENARIOS]). The control weights differ, each
-    the one its
-    controller was tuned with (SAC's ``R`` weighs an action in eq. (10), the NMPC's
+    the one its controller was tuned with (SAC's ``R`` weighs an action in eq. (10), the NMPC's
     the control in its objective). Per-step times: SAC's compiled cycle called from
     Python ([`asap.simulate`][asap.simulation.closed_loop.simulate]'s loop), the NMPC's estimator
-    update and IPOPT solve
-    ([`asap.baselines.run_nmpc`][asap.baselines.nmpc.run_nmpc]). CasADi must be installed.
+    update and IPOPT solve ([`asap.baselines.run_nmpc`][asap.baselines.nmpc.run_nmpc]). CasADi must
+    be installed.
 
     Parameters
     ----------

@@ -52,8 +52,7 @@ def run_bench(
     quick:
         For tests and CI, not for reporting: [`QUICK_CYCLES`][asap.bench.timing.QUICK_CYCLES]
         cycles, compiled with [`QUICK_COMPILER_OPTIONS`][asap.bench.timing.QUICK_COMPILER_OPTIONS],
-        the
-        growth measured on three short horizons of the cheapest configuration (lowest
+        the growth measured on three short horizons of the cheapest configuration (lowest
         order, non-adaptive) and studies (if asked for) in their quick versions.
     cycles:
         Timed cycles per configuration (default [`CYCLES`][asap.bench.timing.CYCLES], or
@@ -184,6 +183,5 @@ def run_bench(
 
 def _machine() -> dict[str, Any]:
     """[`asap.provenance.machine_info`][asap.provenance.machine_info] and whether JAX computes in
-    float64: the
-    precision of every timed cycle."""
+    float64: the precision of every timed cycle."""
     return {**machine_info(), "x64": bool(jax.config.jax_enable_x64)}

@@ -69,8 +69,7 @@ def horizon_scaling(
     dict
         ``system``, ``order``, ``adaptive``, ``points`` (per horizon), ``fit`` (of the
         medians, [`linear_fit`][asap.bench.scaling.linear_fit]), ``fit_of_min`` (of the fastest
-        cycles),
-        ``linear`` and ``criterion``.
+        cycles), ``linear`` and ``criterion``.
     """
     rows = sorted(rows, key=lambda r: r["horizon_steps"])
     fit = linear_fit([r["horizon_steps"] for r in rows], [r["median_ms"] for r in rows])

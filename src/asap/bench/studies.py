@@ -64,8 +64,7 @@ def run_studies(systems: Sequence[BenchSystem], quick: bool = False) -> dict[str
     A fresh process starts with XLA's default CPU thread pool (``NPROC`` removed from
     its environment), which the studies' threads of batched runs need, whatever this
     process's pool is ([`asap.compilation.configure_cpu`][asap.compilation.configure_cpu]); and its
-    time is what
-    ``asap reproduce`` costs. ``wall_s`` is measured inside that process.
+    time is what ``asap reproduce`` costs. ``wall_s`` is measured inside that process.
 
     Parameters
     ----------

@@ -4,10 +4,8 @@ The cycle is compiled ahead of time on a packed state (as
 [`asap.SAC.step`][asap.controller.SAC.step] runs
 it), then called once per sample from Python on the measurements of a closed loop, each
 call timed to ``block_until_ready``. [`dispatch_floor`][asap.bench.timing.dispatch_floor] is the
-same call of a
-program that computes nothing; [`paired_overhead`][asap.bench.timing.paired_overhead] times the
-adaptive loop against
-the plain one on the same samples, in interleaved pairs.
+same call of a program that computes nothing; [`paired_overhead`][asap.bench.timing.paired_overhead]
+times the adaptive loop against the plain one on the same samples, in interleaved pairs.
 """
 
 from __future__ import annotations
@@ -45,9 +43,8 @@ def packed(controller: Controller, state) -> tuple[Callable, jax.Array, StatePac
     """``controller.cycle`` on a packed state: ``(vector, t, x) -> (vector, u)``.
 
     This is what [`asap.SAC.step`][asap.controller.SAC.step] runs
-    ([`asap.realtime`][asap.realtime]): the state crosses
-    the call as one vector, so the dispatch cost does not grow with its number of
-    arrays (21 for the adaptive controller).
+    ([`asap.realtime`][asap.realtime]): the state crosses the call as one vector, so the dispatch
+    cost does not grow with its number of arrays (21 for the adaptive controller).
 
     Returns
     -------
@@ -68,8 +65,7 @@ def compile_cycle(
     cycle: Callable, state, t, x, compiler_options: Mapping[str, Any] | None = None
 ) -> tuple[Any, float, float]:
     """Trace, lower and compile ``cycle`` (e.g. the packed cycle of
-    [`packed`][asap.bench.timing.packed]) for
-    ``(state, t, x)``.
+    [`packed`][asap.bench.timing.packed]) for ``(state, t, x)``.
 
     JAX's persistent compilation cache is off meanwhile (the studies turn it on), so
     that the time is a compilation and not a read from disk.
@@ -84,8 +80,7 @@ def compile_cycle(
         XLA options; default
         [`asap.compilation.COMPILER_OPTIONS`][asap.compilation.COMPILER_OPTIONS], those
         [`asap.SAC.step`][asap.controller.SAC.step] compiles with, so that what is timed is what a
-        real-time
-        loop runs.
+        real-time loop runs.
 
     Returns
     -------
@@ -154,8 +149,7 @@ def time_closed_loop(
     ----------
     controller:
         A controller ([`SAC`][asap.controller.SAC], [`AdaptiveSAC`][asap.adaptive.AdaptiveSAC]): its
-        ``system``,
-        ``cost``, ``ts``, ``init_state``, pure ``cycle``, and ``sac`` and ``sac_state``
+        ``system``, ``cost``, ``ts``, ``init_state``, pure ``cycle``, and ``sac`` and ``sac_state``
         for the prediction's accuracy.
     plant:
         The true system, integrated between cycles with

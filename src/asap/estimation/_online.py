@@ -1,9 +1,8 @@
 """Online estimation of a [`System`][asap.system.System]'s unknown parameters, Fig. 2.
 
 [`OnlineEstimator`][asap.estimation._online.OnlineEstimator] chains the derived linear parametric
-model, the regression
-filters and one RLS estimator per group of rows, sample by sample, as pure functions of
-a pytree state, so that a closed loop can run it inside ``jax.lax.scan``.
+model, the regression filters and one RLS estimator per group of rows, sample by sample, as pure
+functions of a pytree state, so that a closed loop can run it inside ``jax.lax.scan``.
 """
 
 from __future__ import annotations
@@ -40,8 +39,7 @@ class OnlineState(NamedTuple):
     rls:
         The estimator groups (one per row, or one when ``joint``) stacked into one
         [`RLSState`][asap.estimation._rls.RLSState] with a leading group axis: ``theta`` ``(G, p)``,
-        ``P``
-        ``(G, p, p)``, ``eps`` ``(G, q)``, ``skipped``, ``count`` and ``resets``
+        ``P`` ``(G, p, p)``, ``eps`` ``(G, q)``, ``skipped``, ``count`` and ``resets``
         ``(G,)``, where ``p`` is the largest group's size; smaller groups are padded (see
         [`OnlineEstimator.group_estimates`][asap.estimation._online.OnlineEstimator.group_estimates]
         and [`OnlineEstimator.covariances`][asap.estimation._online.OnlineEstimator.covariances]

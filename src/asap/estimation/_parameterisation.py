@@ -329,8 +329,8 @@ def _check_linear(system, hess, f, rows, unknown, cols) -> None:
     unless ``d2 f_rows / d theta_U2 = 0``.
 
     ``hess`` and ``f`` come from [`_analyse`][asap.estimation._parameterisation._analyse]; ``cols``
-    locate ``unknown`` among its
-    candidates. The test is exact for a linear map, whose Hessian vanishes identically.
+    locate ``unknown`` among its candidates. The test is exact for a linear map, whose Hessian
+    vanishes identically.
     """
     hess = hess[:, :, list(rows)][..., cols, :][..., cols]
     f = f[:, :, list(rows)]

@@ -3,17 +3,15 @@
 Two estimators share one numerically careful update:
 
 * [`DiscreteRLS`][asap.estimation._rls.DiscreteRLS], eqs. (15)-(17) in the stable form. As printed,
-  (16) uses the
-  *old* covariance, ``theta(k+1) = theta(k) + P(k) eps phi / m``; with the paper's
+  (16) uses the *old* covariance, ``theta(k+1) = theta(k) + P(k) eps phi / m``; with the paper's
   ``P0 = 5e4 I`` or ``1e8 I`` that gain is enormous and the estimate diverges (see the
   reading notes, and the test that shows it). The minimiser of the recursive
   least-squares cost uses ``P(k+1)``, i.e.
   ``theta(k+1) = theta(k) + P(k) phi eps / (m + phi^T P(k) phi)``, which is what is
   implemented.
 * [`ContinuousRLS`][asap.estimation._rls.ContinuousRLS], eqs. (12)-(14) normalised, ``Pdot = -P phi
-  phi^T P / m^2``,
-  ``thetadot = P eps phi / m^2`` ((13) as printed drops ``phi``), integrated **exactly**
-  over one sample period with ``z`` and ``phi`` held: with ``phi`` constant,
+  phi^T P / m^2``, ``thetadot = P eps phi / m^2`` ((13) as printed drops ``phi``), integrated
+  **exactly** over one sample period with ``z`` and ``phi`` held: with ``phi`` constant,
   ``d(P^-1)/dt = phi phi^T / m^2`` and ``d(P^-1 theta)/dt = phi z / m^2`` are linear,
   so no Runge-Kutta error enters.
 
@@ -388,8 +386,7 @@ class ContinuousRLS(_RLSBase):
         ``beta >= 0`` (1/s), exponential forgetting of old data.
     p0, normaliser, bounds, dead_zone, max_eigenvalue, min_eigenvalue, reset_trace, anti_windup:
         As for [`DiscreteRLS`][asap.estimation._rls.DiscreteRLS] (``m`` enters squared here; the
-        anti-windup applies
-        with a positive ``forgetting_rate``).
+        anti-windup applies with a positive ``forgetting_rate``).
     """
 
     ts: float

@@ -32,13 +32,9 @@ samples of a set, raw and against the measurement low-passed at 0.7 Hz (zero pha
 then normalised by the low-passed signal's std). Held-out figures come from
 leave-one-folder-out refits, each warm-started from the full fit.
 
-Modules: `fish_data` (the run files),
-`structures`, `regression`
-(stage 1), `output_error` (stage 2),
-`structure_fit` (one structure with its folds),
-`scoring`, `report`,
-`identify` (the driver) and
-`online_rls` (the paper's RLS over the same runs).
+Modules: `fish_data` (the run files), `structures`, `regression`
+(stage 1), `output_error` (stage 2), `structure_fit` (one structure with its folds),
+`scoring`, `report`, `identify` (the driver) and `online_rls` (the paper's RLS over the same runs).
 """
 
 from asap.identification.fish_data import (

@@ -1,8 +1,7 @@
 """The driver: fit the structures to the runs, score them, write the report.
 
 [`identify_fish`][asap.identification.identify.identify_fish] runs the two stages of the package on
-every requested structure
-(`structure_fit`), predicts held-out folders and a validation
+every requested structure (`structure_fit`), predicts held-out folders and a validation
 folder, scores everything against the constant-per-run bar, and writes
 ``identification.json``, the figures and the online RLS's ``rls.json``.
 """
@@ -391,9 +390,8 @@ def identify_fish(
         fit starts: a path that is a file, or a folder in which no file can be made, is
         refused at once.
     structures:
-        Which of `STRUCTURES` to fit; the first
-        one's parameters are the result's ``params`` (``"paper"``, the study's
-        structure, by default).
+        Which of `STRUCTURES` to fit; the first one's parameters are the result's ``params``
+        (``"paper"``, the study's structure, by default).
     folds:
         Also run leave-one-folder-out refits and report held-out figures.
     progress:

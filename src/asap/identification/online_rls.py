@@ -1,11 +1,9 @@
 """The paper's online discrete RLS (15)-(17) run over the real runs, against the batch fit.
 
 [`fish_rls_convergence`][asap.identification.online_rls.fish_rls_convergence] feeds the runs, one
-after the other, to
-[`asap.estimation.OnlineEstimator`][asap.estimation._online.OnlineEstimator] on the fish's linear
-parameterisation
-(36)-(38) (one RLS per velocity equation), and records how its estimates approach the
-output-error batch fit and its own least-squares target;
+after the other, to [`asap.estimation.OnlineEstimator`][asap.estimation._online.OnlineEstimator] on
+the fish's linear parameterisation (36)-(38) (one RLS per velocity equation), and records how its
+estimates approach the output-error batch fit and its own least-squares target;
 [`rls_report`][asap.identification.online_rls.rls_report] puts that in
 numbers (``rls.json``) and [`plot_rls`][asap.identification.online_rls.plot_rls] in a figure.
 """
@@ -42,9 +40,8 @@ def fish_rls_convergence(
     """Run the paper's discrete RLS (15)-(17) over the real runs, one after the other.
 
     The estimator is [`asap.estimation.OnlineEstimator`][asap.estimation._online.OnlineEstimator] on
-    the robotic fish's
-    linear parameterisation (36)-(38): one RLS per velocity equation (4 + 4 + 3 lumps),
-    regression filters ``s/(s+a)``, ``1/(s+a)``, ``P(0) = p0 I``. The runs are fed in
+    the robotic fish's linear parameterisation (36)-(38): one RLS per velocity equation (4 + 4 + 3
+    lumps), regression filters ``s/(s+a)``, ``1/(s+a)``, ``P(0) = p0 I``. The runs are fed in
     sequence, each under its constant virtual input; between runs a non-finite sample
     unprimes the filters so that each run restarts them at its own first state, while
     ``theta`` and ``P`` carry over.

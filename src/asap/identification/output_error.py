@@ -3,13 +3,12 @@
 Every run of a [`RunBatch`][asap.identification.fish_data.RunBatch] is simulated under its
 constant virtual inputs (fixed-step RK4 at the sample step, ``lax.scan``, vmapped over
 runs, compiled once: [`OutputErrorProblem`][asap.identification.output_error.OutputErrorProblem]),
-and the parameters minimise the
-squared simulation error of ``(v1, v2, omega)``, each channel scaled by its pooled
-standard deviation. [`levenberg_marquardt`][asap.identification.output_error.levenberg_marquardt]
-solves that problem on normal equations
-built in JAX by forward-mode differentiation through the simulation. It can also
-estimate each run's initial state as nuisance parameters, eliminated run by run (Schur
-complement), which a dense `scipy.optimize.least_squares` Jacobian (27000 x 170)
+and the parameters minimise the squared simulation error of ``(v1, v2, omega)``, each channel scaled
+by its pooled standard deviation.
+[`levenberg_marquardt`][asap.identification.output_error.levenberg_marquardt]
+solves that problem on normal equations built in JAX by forward-mode differentiation through the
+simulation. It can also estimate each run's initial state as nuisance parameters, eliminated run by
+run (Schur complement), which a dense `scipy.optimize.least_squares` Jacobian (27000 x 170)
 could not afford. Bounds come from a change of variables
 ([`to_bounded`][asap.identification.output_error.to_bounded]).
 """
@@ -190,9 +189,8 @@ class OutputErrorProblem:
     """The output-error problem of one batch of runs, compiled once.
 
     One instance serves every structure and fold: the functions work on the raw
-    parameter vector ``p`` (`N_RAW`), structures
-    compose their map ``u -> p`` by the chain rule on the small normal-equation
-    matrices (`maps`), per-run weights select the runs of a fold without
+    parameter vector ``p`` (`N_RAW`), structures compose their map ``u -> p`` by the chain rule on
+    the small normal-equation matrices (`maps`), per-run weights select the runs of a fold without
     recompiling, and the initial states ``x0 (R, 3)`` are arguments, estimated or given.
     Residuals are against the raw measurement, each channel divided by ``scale``.
 

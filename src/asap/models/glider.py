@@ -24,13 +24,11 @@ D cos(alpha)``; with those signs the kinetic energy is not conserved and the gli
 blow up.
 
 Two forms are provided. [`glider_physical_dynamics`][asap.models.glider.glider_physical_dynamics] is
-written in the physical
-parameters ([`GliderParameters`][asap.models.glider.GliderParameters]).
+written in the physical parameters ([`GliderParameters`][asap.models.glider.GliderParameters]).
 [`glider_dynamics`][asap.models.glider.glider_dynamics] is the same model in
 the 18 lumped parameters of the linear parameterisation (27)-(29) (see
 `LUMPED_NAMES` and [`LUMPED_FORMULAS`][asap.models.glider.LUMPED_FORMULAS]): it is linear in them
-and affine in
-the inputs, so the regressor of each of (27)-(29) is exactly the Jacobian of ``f``
+and affine in the inputs, so the regressor of each of (27)-(29) is exactly the Jacobian of ``f``
 with respect to the parameters ([`glider_regressor`][asap.models.glider.glider_regressor] writes it
 out).
 
@@ -338,10 +336,8 @@ def glider_physical_dynamics(
         ``(2,)`` input ``(rp1, m0)`` in m and kg.
     phys:
         A [`GliderParameters`][asap.models.glider.GliderParameters], or its values as a vector in
-        the order of
-        [`GliderParameters.names`][asap.models.glider.GliderParameters.names] (so that a
-        [`System`][asap.system.System] can
-        carry them).
+        the order of [`GliderParameters.names`][asap.models.glider.GliderParameters.names] (so that
+        a [`System`][asap.system.System] can carry them).
     speed_epsilon:
         The smoothing speed at rest (m/s), see the module notes.
     """

@@ -24,10 +24,9 @@ physical parameters (see [`lumped_from_physical`][asap.models.robotic_fish.lumpe
 
 The flapping frequency ``omega_a`` is kept out of the lumps: it is an argument of
 [`robotic_fish`][asap.models.robotic_fish.robotic_fish] (the paper's study uses ``3 pi / 2``; the
-real runs were recorded at
-1 Hz, ``2 pi``), so lumps identified at one frequency carry over to another as the
-averaged model predicts (input gains scale with ``omega_a^2``). The model is linear in
-the eleven lumps, so its linear parameterisation (36)-(38) is exact.
+real runs were recorded at 1 Hz, ``2 pi``), so lumps identified at one frequency carry over to
+another as the averaged model predicts (input gains scale with ``omega_a^2``). The model is linear
+in the eleven lumps, so its linear parameterisation (36)-(38) is exact.
 
 **Inputs.** (33)-(35) are not affine in the controlled ``(alpha_a^2, alpha_0)``. The
 model is written in the *virtual inputs*::
@@ -37,9 +36,9 @@ model is written in the *virtual inputs*::
 in which it is affine (and still linear in the parameters).
 [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs] maps
 amplitude and bias to ``w``; [`physical_inputs`][asap.models.robotic_fish.physical_inputs] maps a
-``w`` back to an amplitude in
-``[0, 30 deg]`` and a bias in ``[-47 deg, 47 deg]``, first moving ``w`` to the closest
-reachable point ([`project_virtual_inputs`][asap.models.robotic_fish.project_virtual_inputs]).
+``w`` back to an amplitude in ``[0, 30 deg]`` and a bias in ``[-47 deg, 47 deg]``, first moving
+``w`` to the closest reachable point
+([`project_virtual_inputs`][asap.models.robotic_fish.project_virtual_inputs]).
 [`virtual_input_bounds`][asap.models.robotic_fish.virtual_input_bounds] is the
 box the controller saturates ``w`` to.
 
@@ -419,13 +418,10 @@ def physical_inputs(
 
     ``w`` is first moved to the closest reachable point by
     [`project_virtual_inputs`][asap.models.robotic_fish.project_virtual_inputs] (by default ``w2``
-    clipped to its bound, then ``w1``
-    to the interval reachable at that ``w2``; ``priority="w1"`` the other way round),
-    so the result always lies in
-    ``[0, max_amplitude] x [-max_bias, max_bias]``, and inverts
-    [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs]
-    exactly where ``w`` is reachable. At ``w = 0`` the bias is 0. Jittable; ``w`` is
-    ``(..., 2)``.
+    clipped to its bound, then ``w1`` to the interval reachable at that ``w2``; ``priority="w1"``
+    the other way round), so the result always lies in ``[0, max_amplitude] x [-max_bias,
+    max_bias]``, and inverts [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs] exactly
+    where ``w`` is reachable. At ``w = 0`` the bias is 0. Jittable; ``w`` is ``(..., 2)``.
     """
     wp = project_virtual_inputs(w, max_amplitude, max_bias, priority)
     w1, w2 = wp[..., 0], wp[..., 1]

@@ -1,11 +1,9 @@
 """Closed-loop simulation: a controller against a plant with its own (true) parameters.
 
 [`simulate`][asap.simulation.closed_loop.simulate] runs one closed loop (timed cycle by cycle, or
-compiled whole);
-[`simulate_batch`][asap.simulation.batch.simulate_batch] runs many in one compiled, ``vmap``-ed
-program; both return
-[`SimulationResult`][asap.simulation.result.SimulationResult], which saves, loads, exports to CSV
-and plots.
+compiled whole); [`simulate_batch`][asap.simulation.batch.simulate_batch] runs many in one compiled,
+``vmap``-ed program; both return [`SimulationResult`][asap.simulation.result.SimulationResult],
+which saves, loads, exports to CSV and plots.
 
 Modules: [`plant`][asap.simulation.plant] (the true system over one sample),
 [`closed_loop`][asap.simulation.closed_loop] (one run), [`batch`][asap.simulation.batch] (many) and

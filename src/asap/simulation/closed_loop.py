@@ -89,8 +89,7 @@ def closed_loop_steps(
 
 def initial_carry(controller: Controller, state0, x0):
     """The carry of [`closed_loop_steps`][asap.simulation.closed_loop.closed_loop_steps] at the
-    start of a run (the actuator at
-    the controller's initial control)."""
+    start of a run (the actuator at the controller's initial control)."""
     return (state0, x0, jnp.asarray(False), jnp.asarray(controller.last_control(state0)))
 
 

@@ -15,8 +15,7 @@ def plant_step(plant: System, cost: Cost, theta, t, x, u, ts: float, substeps: i
 
     The same RK4 step with running cost as the controller's prediction
     ([`asap.prediction.step_map`][asap.prediction.step_map]), on ``substeps`` finer steps, so that
-    the
-    reported tracking cost is the integral of (3)'s integrand along the true motion.
+    the reported tracking cost is the integral of (3)'s integrand along the true motion.
     """
     dt = ts / substeps
     step = step_map(plant, cost, theta, dt)

@@ -8,19 +8,16 @@ estimates the eleven lumped parameters of the linear parameterisation (36)-(38) 
 one discrete RLS (15)-(17) per velocity equation with ``P(0) = 1e8 I``; the comparison
 is with the non-adaptive controller that keeps its wrong parameters and with the oracle
 (see [`asap.studies.runner`][asap.studies.runner]). The true parameters ``theta*`` are the ones
-identified
-from the real robot's runs (`asap.models.robotic_fish.FISH_LUMPED_PARAMS`).
+identified from the real robot's runs (`asap.models.robotic_fish.FISH_LUMPED_PARAMS`).
 
 **Model and plant.** SAC plans with [`robotic_fish`][asap.models.robotic_fish.robotic_fish], the
 model affine in the virtual inputs ``w = (w1, w2)`` (thrust and turning factors), whose
 box bounds also contain inputs no tail can produce (a turn without thrust). The plant is
 the same equations fed with what the tail can do: ``w`` projected onto the reachable set
 ([`fish_input_map`][asap.studies.fish.fish_input_map], thrust first). The closed loop applies that
-map to each command
-(`StudySpec.input_map`): the plant receives, the estimator regresses on, and SAC's
-committed plan holds the realisable input. [`fish_plant`][asap.studies.fish.fish_plant] applies it
-as well, so a
-plant used on its own is never fed an unreachable input.
+map to each command (`StudySpec.input_map`): the plant receives, the estimator regresses on, and
+SAC's committed plan holds the realisable input. [`fish_plant`][asap.studies.fish.fish_plant]
+applies it as well, so a plant used on its own is never fed an unreachable input.
 
 The choices where the paper is silent, and the measurements behind them, are in
 `CHOICES` (and every ``summary.md``).
@@ -283,8 +280,7 @@ def fish_spec(*, oracle_starts: bool = True, input_priority: str = INPUT_PRIORIT
     """The fish, its cost, the input map, labels and the discussion of the results.
 
     ``oracle_starts``: also run the oracle from [`ORACLE_STARTS`][asap.studies.fish.ORACLE_STARTS]
-    (same batch).
-    ``input_priority``: what the tail keeps of an unreachable command, ``"w1"`` (the
+    (same batch). ``input_priority``: what the tail keeps of an unreachable command, ``"w1"`` (the
     study's choice, thrust) or ``"w2"`` (the turn; to reproduce the comparison of
     `CHOICES`, e.g. ``run_study(fish_spec(input_priority="w2"), fish_config(),
     out)``).

@@ -1,13 +1,11 @@
 """The studies, by name: what ``asap reproduce``, ``asap sweep`` and ``asap bench`` find.
 
 A [`Study`][asap.studies.registry.Study] is a name, a ``run`` function that writes the study's
-files, the
-command-line options it takes, and, for a parameter-error study, its ``config`` and
+files, the command-line options it takes, and, for a parameter-error study, its ``config`` and
 ``spec`` factories (what a sweep varies and the benchmarks time).
-[`get_study`][asap.studies.registry.get_study]
-finds a built-in study; [`resolve_system`][asap.studies.registry.resolve_system] also finds a user's
-own parameter-error
-system given as ``"package.module:name"`` (a module with ``<name>_config()`` and
+[`get_study`][asap.studies.registry.get_study] finds a built-in study;
+[`resolve_system`][asap.studies.registry.resolve_system] also finds a user's
+own parameter-error system given as ``"package.module:name"`` (a module with ``<name>_config()`` and
 ``<name>_spec()``).
 """
 

@@ -1,12 +1,10 @@
 """Running a parameter-error study: its batches, then its files.
 
 [`run_order`][asap.studies.runner.run_order] runs all cases of one SAC order as one compiled,
-batched closed loop;
-[`run_study`][asap.studies.runner.run_study] runs every order of a configuration and writes the
-study's outputs,
-all atomically (a file is complete or absent): ``metrics.json`` (a list of runs),
-``metrics.csv``, ``summary.md``, ``config.json``, ``timing.json``, figures in PNG and
-SVG, and the uniform-error runs as ``runs/*.npz``
+batched closed loop; [`run_study`][asap.studies.runner.run_study] runs every order of a
+configuration and writes the study's outputs, all atomically (a file is complete or absent):
+``metrics.json`` (a list of runs), ``metrics.csv``, ``summary.md``, ``config.json``,
+``timing.json``, figures in PNG and SVG, and the uniform-error runs as ``runs/*.npz``
 ([`load`][asap.simulation.result.SimulationResult.load]).
 """
 
@@ -77,14 +75,13 @@ def run_order(
     ``cache``: a dict kept between calls with the same ``spec``, ``config`` and
     ``order``, where the controller and the compiled closed loops are kept
     (``programs`` of [`simulate_batch`][asap.simulation.batch.simulate_batch]): later batches of the
-    same size
-    skip building, tracing and compiling ([`asap.sweep`][asap.sweep]).
+    same size skip building, tracing and compiling ([`asap.sweep`][asap.sweep]).
 
     The adaptive, non-adaptive and oracle runs share one program: each starts
     [`AdaptiveSAC`][asap.adaptive.AdaptiveSAC] with ``adapt`` on or off
-    ([`init_state`][asap.adaptive.AdaptiveSAC.init_state]).
-    Compiling the closed loop costs more than simulating a quick study, so one program
-    per order, not one per variant, is what keeps a study inside its time budget.
+    ([`init_state`][asap.adaptive.AdaptiveSAC.init_state]). Compiling the closed loop costs more
+    than simulating a quick study, so one program per order, not one per variant, is what keeps a
+    study inside its time budget.
     """
     controller = None if cache is None else cache.get("controller")
     if controller is None:

@@ -1,15 +1,13 @@
 """What a parameter-error study runs with: a few small settings objects, one per part.
 
 A [`StudyConfig`][asap.studies.settings.StudyConfig] is the study's name and five groups: the
-controller
-([`ControllerSettings`][asap.studies.settings.ControllerSettings]), the estimator
+controller ([`ControllerSettings`][asap.studies.settings.ControllerSettings]), the estimator
 ([`EstimatorSettings`][asap.studies.settings.EstimatorSettings]), the plant
 ([`PlantSettings`][asap.studies.settings.PlantSettings]), the grid of cases
 ([`CaseSettings`][asap.studies.settings.CaseSettings]) and how the batches
 run ([`RunnerSettings`][asap.studies.settings.RunnerSettings]). Every field name is unique across
-the groups, so a
-setting can be named by its field alone (``config.replace(p0=1e6)``, or ``p0 = 1e6``
-under ``[study]`` in a sweep file). ``config.json`` holds the groups as written here.
+the groups, so a setting can be named by its field alone (``config.replace(p0=1e6)``, or ``p0 =
+1e6`` under ``[study]`` in a sweep file). ``config.json`` holds the groups as written here.
 """
 
 from __future__ import annotations

@@ -12,21 +12,19 @@ How it runs:
   [`make_cases`][asap.studies.cases.make_cases] builds the cases,
   [`run_order`][asap.studies.runner.run_order] simulates a batch of them with
   [`simulate_batch`][asap.simulation.batch.simulate_batch] (``jax.vmap``: one compiled program for
-  every run of a
-  batch), [`run_metrics`][asap.studies.metrics.run_metrics] measures each run.
+  every run of a batch), [`run_metrics`][asap.studies.metrics.run_metrics] measures each run.
 * Runs are cut into batches of ``batch_size`` runs of one system and SAC order
   (`batch`). The last batch is padded with copies of its last run
   (dropped afterwards) so that every batch has the same shapes: a worker process
   traces and compiles the closed loop once per system and order and reuses it for all
   its later batches (``programs`` of [`simulate_batch`][asap.simulation.batch.simulate_batch]);
-  JAX's persistent
-  compilation cache also spares the other processes most of the compile time.
+  JAX's persistent compilation cache also spares the other processes most of the compile time.
 * Batches are tasks of a Dask cluster (``dask.distributed``, `execute`):
   a `LocalCluster` of worker processes by default, an existing
   scheduler with ``scheduler=``, or this process alone with ``workers=0``. A scheduler
   that does not answer within [`SCHEDULER_TIMEOUT_S`][asap.sweep.execute.SCHEDULER_TIMEOUT_S]
-  seconds is
-  refused ([`SchedulerError`][asap.sweep.execute.SchedulerError]) before anything is written.
+  seconds is refused ([`SchedulerError`][asap.sweep.execute.SchedulerError]) before anything is
+  written.
 * Results are written as each batch comes back, one file per run,
   ``DIR/runs/<run_id>.json``, atomically (`store`). A sweep started
   again in the same DIR skips every run that has its file; the aggregate files
@@ -49,8 +47,7 @@ settings, and a ``settings.json`` that cannot be read.
 Every refusal (a bad sweep file, output folder or scheduler, or a bad argument) is a
 ``ValueError`` (a [`SweepConfigError`][asap.sweep.config.SweepConfigError] but for the arguments of
 [`run_sweep`][asap.sweep.execute.run_sweep]), raised before anything is written into DIR; ``asap
-sweep`` exits
-with 0 when every run is done and ok, 1 when some failed, 2 on a refusal and 130 when
+sweep`` exits with 0 when every run is done and ok, 1 when some failed, 2 on a refusal and 130 when
 interrupted (the same command then resumes).
 """
 

@@ -2,12 +2,10 @@
 
 The pending runs of each system and SAC order are cut into batches of one size
 ([`make_batches`][asap.sweep.batch.make_batches]), the last padded with copies of its last run
-(dropped
-afterwards), so that a worker process traces and compiles the closed loop once per
+(dropped afterwards), so that a worker process traces and compiles the closed loop once per
 system and order and reuses it for all its later batches (``programs`` of
 [`simulate_batch`][asap.simulation.batch.simulate_batch]). [`run_batch`][asap.sweep.batch.run_batch]
-simulates one batch with
-[`run_order`][asap.studies.runner.run_order] and measures its runs with
+simulates one batch with [`run_order`][asap.studies.runner.run_order] and measures its runs with
 [`run_metrics`][asap.studies.metrics.run_metrics]; `failed_rows` records a batch that
 raised.
 """

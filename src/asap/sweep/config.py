@@ -3,11 +3,9 @@
 [`load_sweep_config`][asap.sweep.config.load_sweep_config] reads a TOML file and
 [`parse_sweep_config`][asap.sweep.config.parse_sweep_config] checks a
 parsed one into a [`SweepConfig`][asap.sweep.config.SweepConfig]; every refusal is a
-[`SweepConfigError`][asap.sweep.config.SweepConfigError]
-that names the file and the key. The ``[study]`` table takes any setting of
-[`asap.studies.settings`][asap.studies.settings] by its field name alone (``p0 = 5e4``), checked
-against
-the field's type, except those the sweep sets itself
+[`SweepConfigError`][asap.sweep.config.SweepConfigError] that names the file and the key. The
+``[study]`` table takes any setting of [`asap.studies.settings`][asap.studies.settings] by its field
+name alone (``p0 = 5e4``), checked against the field's type, except those the sweep sets itself
 ([`SWEEP_OWNED`][asap.sweep.config.SWEEP_OWNED]).
 """
 

@@ -1,11 +1,9 @@
 """Running a sweep: its batches in this process or on a Dask cluster, then the summary.
 
 [`run_sweep`][asap.sweep.execute.run_sweep] plans the sweep, checks the output folder and finds the
-runs already
-done there, connects to the scheduler if one is given (within
+runs already done there, connects to the scheduler if one is given (within
 [`SCHEDULER_TIMEOUT_S`][asap.sweep.execute.SCHEDULER_TIMEOUT_S]), and only then writes into the
-folder and hands the batches
-to a `LocalCluster` of worker processes (the default), to that
+folder and hands the batches to a `LocalCluster` of worker processes (the default), to that
 scheduler or to this process alone (``workers=0``). Each batch's runs are written as it
 comes back; the aggregate files are rebuilt at the end, also when the sweep is
 interrupted.

@@ -1,16 +1,12 @@
 """The grid of a sweep: each system's settings, its runs and their ids.
 
 [`plan_sweep`][asap.sweep.grid.plan_sweep] turns a [`SweepConfig`][asap.sweep.config.SweepConfig]
-into a
-[`SweepPlan`][asap.sweep.grid.SweepPlan]: per system, the study's
-[`StudyConfig`][asap.studies.settings.StudyConfig]
-with the sweep's grid, duration, rate limits and ``[study]`` settings
-(`system_config`), the fingerprint of what a run's result depends on beyond its
+into a [`SweepPlan`][asap.sweep.grid.SweepPlan]: per system, the study's
+[`StudyConfig`][asap.studies.settings.StudyConfig] with the sweep's grid, duration, rate limits and
+``[study]`` settings (`system_config`), the fingerprint of what a run's result depends on beyond its
 run id (`settings_of`, [`settings_id`][asap.sweep.grid.settings_id]), and the runs, in the studies'
-order
-([`grid_runs`][asap.sweep.grid.grid_runs]). A run id (``glider-sac2-adaptive-z+0.5-seed3``,
-[`run_id`][asap.sweep.grid.run_id])
-names what varies in the grid and nothing else.
+order ([`grid_runs`][asap.sweep.grid.grid_runs]). A run id (``glider-sac2-adaptive-z+0.5-seed3``,
+[`run_id`][asap.sweep.grid.run_id]) names what varies in the grid and nothing else.
 """
 
 from __future__ import annotations
@@ -92,8 +88,7 @@ def settings_of(spec: StudySpec, config: StudyConfig) -> dict[str, Any]:
 
     The settings by field name, as a sweep file's ``[study]`` names them (every name is
     unique across the groups), without [`GRID_FIELDS`][asap.sweep.grid.GRID_FIELDS], with the
-    system's name and
-    true parameters.
+    system's name and true parameters.
     """
     nested = config.to_dict()
     settings: dict[str, Any] = {"study": nested["study"]}

@@ -1,11 +1,9 @@
 """A sweep's output folder: the run files, the settings they were made with, the aggregate.
 
 Each run is a file, ``DIR/runs/<run_id>.json`` ([`write_run`][asap.sweep.store.write_run]), written
-atomically
-as its batch comes back: a sweep started again in the same folder skips every run that
+atomically as its batch comes back: a sweep started again in the same folder skips every run that
 has its file ([`load_done`][asap.sweep.store.load_done]). A run file that cannot be read as a run
-record (cut
-short, garbled, hand edited) is not counted done: its run is computed again, replacing
+record (cut short, garbled, hand edited) is not counted done: its run is computed again, replacing
 it, and the summary names it. ``DIR/settings.json`` records, per system, the
 fingerprint of the settings its runs were made with
 ([`check_settings`][asap.sweep.store.check_settings]): a sweep
@@ -19,8 +17,7 @@ sweep's status) are rebuilt from the run files
 ([`write_aggregate`][asap.sweep.store.write_aggregate]): the runs of
 the sweep's grid, then those of earlier grids made with the same settings
 ([`earlier_runs`][asap.sweep.store.earlier_runs]), so that a smaller grid run in the folder does not
-hide the runs
-of a larger one.
+hide the runs of a larger one.
 """
 
 from __future__ import annotations
