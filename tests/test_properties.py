@@ -22,6 +22,7 @@ import asap
 from asap.actuators import as_rate_limits
 from asap.estimation import ContinuousRLS, DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.simulation import Divergence, ResultFileError
+from asap.sweep import SweepConfigError, load_sweep_config
 
 QUIET = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
 PROFILE = settings(max_examples=60, deadline=None, suppress_health_check=QUIET)
@@ -242,6 +243,22 @@ def test_a_result_file_cut_anywhere_is_refused_naming_it(tmp_path_factory, plant
     path.write_bytes(data[: int(cut * len(data))])
     with pytest.raises(ResultFileError, match="cut.npz"):
         asap.SimulationResult.load(path)
+
+
+@FAST
+@given(content=st.one_of(st.binary(max_size=200), st.text(max_size=200).map(str.encode),
+                         st.sampled_from([b'system = "glider"\nzetas = "big"\n',
+                                          b'system = 3\n', b'orders = [7]\nsystem = "fish"\n',
+                                          b'system = "glider"\n[study]\np0 = "x"\n'])))
+def test_any_damaged_sweep_file_is_refused_naming_it(tmp_path_factory, content):
+    path = tmp_path_factory.mktemp("sweep") / "grid.toml"
+    path.write_bytes(content)
+    try:
+        load_sweep_config(path)
+    except SweepConfigError as exc:
+        assert str(path) in str(exc), exc
+    except Exception as exc:  # noqa: BLE001
+        raise AssertionError(f"{type(exc).__name__}: {exc}") from exc
 
 
 _RUNS: dict = {}

@@ -153,7 +153,10 @@ def load_sweep_config(path: str | os.PathLike) -> SweepConfig:
         )
     if not path.is_file():
         raise FileNotFoundError(f"sweep file {str(path)!r} does not exist")
-    text = path.read_text()
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SweepConfigError(f"{path}: not a text file (TOML is UTF-8): {exc}") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
