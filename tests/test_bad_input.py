@@ -144,6 +144,7 @@ def test_a_reference_that_is_not_finite_is_refused():
     ({"desired_sensitivity": "steep"}, "desired_sensitivity must be a number"),
     ({"nominal": [7.0]}, r"nominal \[7.0\] lies outside the input bounds.*'u0' = 7.0"),
     ({"horizon": 0.33}, r"horizon \(0.33 s\) must be a whole number of prediction steps"),
+    ({"horizon": 9e306}, r"horizon \(9e\+306 s\) is inf prediction steps"),
 ])
 def test_sac_refuses_settings_that_would_act_wrongly(system, cost, kwargs, match):
     args = {"horizon": 0.3, "ts": 0.05, **kwargs}

@@ -58,6 +58,9 @@ from asap.system import System
 
 NominalMode = Literal["zero", "last"]
 
+MAX_HORIZON_STEPS = 1_000_000
+"""The most prediction steps a horizon may hold (a cycle's time grows with them)."""
+
 
 class Plan(NamedTuple):
     """Everything one SAC cycle computed, as arrays over the horizon grid.
@@ -297,6 +300,11 @@ class SAC(RealtimeMixin):
         if not isinstance(backtracks, int | np.integer) or backtracks < 0:
             raise ValueError(f"backtracks must be a non-negative integer, got {backtracks}")
         dt = ts / steps_per_sample
+        if not horizon / dt <= MAX_HORIZON_STEPS:
+            raise ValueError(
+                f"horizon ({horizon} s) is {horizon / dt:.3g} prediction steps of {dt:g} s; "
+                f"at most {MAX_HORIZON_STEPS} are allowed"
+            )
         horizon_steps = int(math.ceil(horizon / dt - 1e-9))
         if abs(horizon_steps * dt - horizon) > 1e-9 * horizon:
             raise ValueError(
@@ -326,7 +334,8 @@ class SAC(RealtimeMixin):
             raise ValueError(f"tau_window ({tau_window} s) must not exceed the horizon")
         durations = []
         for k in range(int(backtracks) + 1):
-            steps = max(int(round(max_duration / 2**k / dt)), steps_per_sample)
+            # clipped to the horizon before rounding, so that a huge max_duration stays finite
+            steps = max(int(round(min(max_duration / 2**k / dt, horizon_steps))), steps_per_sample)
             steps = min(steps, horizon_steps)
             if steps not in durations:
                 durations.append(steps)
