@@ -15,7 +15,7 @@ import pytest
 import asap
 from asap.adjoint import adjoints
 from asap.models import cart_pendulum, glider
-from asap.prediction import rollout_cost, rollout_costs, step_map
+from asap.prediction import rollout_costs, step_map, tail_cost
 
 HORIZON_STEPS = 12
 DT = 0.1
@@ -80,20 +80,25 @@ def test_adjoints_are_the_derivatives_of_the_discrete_predicted_cost(case, secon
     xs, _, _, stages = rollout_costs(
         system, cost, theta, t0, jnp.asarray(x0), controls, DT, with_stages=True
     )
-    rho, omega = adjoints(system, cost, theta, times, xs, controls, second_order, stages)
+    rho, omega = jax.jit(adjoints, static_argnums=(0, 1, 6))(
+        system, cost, theta, times, xs, controls, second_order, stages
+    )
     assert (omega is None) == (not second_order)
+
+    def cost_to_go(x, k):
+        # the cost (3) from step k on, through the whole RK4 rollout (k traced, so that
+        # one compiled derivative serves every k)
+        return tail_cost(system, cost, theta, t0, k, x, controls, DT)
+
+    # forward mode: the tail's loop starts at a traced step, which reverse mode cannot take
+    grad = jax.jit(jax.jacfwd(cost_to_go))
+    hessian = jax.jit(jax.jacfwd(jax.jacfwd(cost_to_go)))
     for k in (0, 5, HORIZON_STEPS - 1, HORIZON_STEPS):
-
-        def cost_to_go(x, k=k):
-            if k == HORIZON_STEPS:
-                return cost.terminal_cost(x, t0 + k * DT)
-            return rollout_cost(system, cost, theta, t0 + k * DT, x, controls[k:], DT)
-
-        scale = float(jnp.max(jnp.abs(jax.grad(cost_to_go)(xs[k])))) + 1.0
-        np.testing.assert_allclose(rho[k], jax.grad(cost_to_go)(xs[k]), rtol=1e-10,
-                                   atol=1e-12 * scale)
+        expected = grad(xs[k], k)
+        scale = float(jnp.max(jnp.abs(expected))) + 1.0
+        np.testing.assert_allclose(rho[k], expected, rtol=1e-10, atol=1e-12 * scale)
         if second_order:
-            hess = jax.hessian(cost_to_go)(xs[k])
+            hess = hessian(xs[k], k)
             np.testing.assert_allclose(omega[k], hess, rtol=1e-9,
                                        atol=1e-11 * (float(jnp.max(jnp.abs(hess))) + 1.0))
 
@@ -106,8 +111,9 @@ def test_stage_points_are_recomputed_when_not_given(coupled_system, coupled_cost
     xs, _, _, stages = rollout_costs(
         system, cost, theta, 0.0, jnp.asarray(x0), controls, DT, with_stages=True
     )
-    given = adjoints(system, cost, theta, times, xs, controls, True, stages)
-    recomputed = adjoints(system, cost, theta, times, xs, controls, True)
+    compiled = jax.jit(adjoints, static_argnums=(0, 1, 6))
+    given = compiled(system, cost, theta, times, xs, controls, True, stages)
+    recomputed = compiled(system, cost, theta, times, xs, controls, True)
     for a, b in zip(given, recomputed, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 

@@ -10,6 +10,7 @@ number of examples so that the suite stays within its time budget.
 from __future__ import annotations
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -25,8 +26,13 @@ from asap.simulation import Divergence, ResultFileError
 from asap.sweep import SweepConfigError, load_sweep_config
 
 QUIET = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
-PROFILE = settings(max_examples=60, deadline=None, suppress_health_check=QUIET)
-FAST = settings(max_examples=30, deadline=None, suppress_health_check=QUIET)
+# the same examples on every run, so that the suite passes or fails reproducibly; a
+# search for new failures runs with HYPOTHESIS_RANDOM=1
+RANDOM = bool(os.environ.get("HYPOTHESIS_RANDOM"))
+PROFILE = settings(max_examples=60, deadline=None, suppress_health_check=QUIET,
+                   derandomize=not RANDOM)
+FAST = settings(max_examples=30, deadline=None, suppress_health_check=QUIET,
+                derandomize=not RANDOM)
 
 any_float = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True, width=64),
@@ -175,7 +181,7 @@ def rls_updates():
     return {name: (r, jax.jit(r.update)) for name, r in rls.items()}
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=QUIET)
+@settings(max_examples=80, deadline=None, suppress_health_check=QUIET, derandomize=not RANDOM)
 @given(kind=st.sampled_from(["discrete", "forgetting", "continuous", "plain"]),
        data=st.lists(st.tuples(any_float, st.lists(any_float, min_size=3, max_size=3)),
                      min_size=1, max_size=12))
