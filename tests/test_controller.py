@@ -17,6 +17,7 @@ from asap.insertion import (
 )
 from asap.models import cart_pendulum
 from asap.prediction import rollout_cost
+from needles import fit_local_model, needle_costs
 
 HORIZON = 1.0
 TS = 0.01
@@ -52,46 +53,6 @@ def case(request, coupled_system, coupled_cost):
     return system, cost, controller, plan, spec
 
 
-_NEEDLE_COSTS = {}
-
-
-def needle_costs(system, cost, spec, tau, lambdas, fine=1e-4):
-    """J(0) and J(lambda) of the real needle on [tau, tau + lambda], by a fine RK4 rollout."""
-    steps = int(round(HORIZON / fine))
-    key = (id(system), id(cost), steps)
-    if key not in _NEEDLE_COSTS:
-        theta = jnp.asarray(system.params)
-        k = jnp.arange(steps)
-
-        def J(x0, u1, v, k_tau, n):
-            on = (k >= k_tau) & (k < k_tau + n)
-            controls = jnp.where(on[:, None], v[None, :], u1[None, :])
-            return rollout_cost(system, cost, theta, 0.0, x0, controls, fine)
-
-        _NEEDLE_COSTS[key] = jax.jit(jax.vmap(J, in_axes=(None, None, None, 0, 0)))
-    counts = np.array([0] + [int(round(lam / fine)) for lam in lambdas])
-    starts = np.full(counts.shape, int(round(tau / fine)))
-    starts = np.broadcast_to(starts, counts.shape)
-    Js = _NEEDLE_COSTS[key](
-        jnp.asarray(spec["x0"], dtype=float),
-        jnp.asarray(spec["nominal"], dtype=float),
-        jnp.asarray(spec["value"], dtype=float),
-        jnp.asarray(starts),
-        jnp.asarray(counts),
-    )
-    Js = np.asarray(Js)
-    return float(Js[0]), Js[1:], counts[1:] * fine
-
-
-def fit_local_model(system, cost, spec, tau):
-    """Fit J(lambda) - J(0) = a lambda + b lambda^2 / 2 + c lambda^3 on small needles."""
-    lambdas = np.arange(1, 13) * 4e-4
-    J0, Js, lams = needle_costs(system, cost, spec, tau, lambdas)
-    design = np.stack([lams, 0.5 * lams**2, lams**3], axis=1)
-    coef, *_ = np.linalg.lstsq(design, Js - J0, rcond=None)
-    return coef[0], coef[1]
-
-
 @pytest.mark.parametrize("k_tau", [10, 45])
 def test_mode_insertion_gradient_and_hessian_match_simulated_needles(case, k_tau):
     system, cost, controller, plan, spec = case
@@ -104,7 +65,7 @@ def test_mode_insertion_gradient_and_hessian_match_simulated_needles(case, k_tau
     predicted_d2 = float(
         insertion_hessian(system, cost, theta, plan.times[k_tau], x, u1, v, rho, omega)
     )
-    d1, d2 = fit_local_model(system, cost, spec, tau)
+    d1, d2 = fit_local_model(system, cost, spec, tau, HORIZON)
     assert abs(predicted_d1) > 1e-2  # the needle matters, so the comparison means something
     np.testing.assert_allclose(predicted_d1, d1, rtol=2e-3)
     np.testing.assert_allclose(predicted_d2, d2, rtol=2e-2, atol=1e-2 * abs(predicted_d1))
@@ -131,11 +92,13 @@ def test_symmetric_needle_is_not_what_8_predicts(coupled_system, coupled_cost):
     fine = 1e-4
     Js = []
     for lam in lambdas:
-        J0, (J,), _ = needle_costs(coupled_system, coupled_cost, spec, tau - lam / 2, [lam], fine)
+        J0, (J,), _ = needle_costs(
+            coupled_system, coupled_cost, spec, tau - lam / 2, [lam], HORIZON, fine
+        )
         Js.append(J - J0)
     design = np.stack([lambdas, 0.5 * lambdas**2, lambdas**3], axis=1)
     coef, *_ = np.linalg.lstsq(design, np.array(Js), rcond=None)
-    d1, _ = fit_local_model(coupled_system, coupled_cost, spec, tau)
+    d1, _ = fit_local_model(coupled_system, coupled_cost, spec, tau, HORIZON)
     assert abs(coef[1] - d2_pred) > 10 * 2e-2 * abs(d2_pred) + 1e-2 * abs(d1)
 
 

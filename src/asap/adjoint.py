@@ -109,7 +109,7 @@ def adjoints(
         return system.f(put(x, read, x_read), u, theta)
 
     Jf = jax.vmap(lambda x, u: jax.jacfwd(f_of_read)(take(x, read), x, u))(X, stage_u)
-    dl = jax.vmap(jax.grad(cost.running_cost))(X, stage_t)
+    dl = jax.vmap(jax.grad(cost.running_cost))(X, stage_t, stage_u)
     J = per_stage(jnp.concatenate([_widen(Jf, read, n, 2), dl[:, None, :]], axis=1))
     eye = jnp.eye(n, dtype=xs.dtype)
     S = [jnp.broadcast_to(eye, (steps, n, n))]
@@ -147,7 +147,7 @@ def adjoints(
         return jax.hessian(lambda xr: jnp.sum(weight * f_of_read(xr, x, u)))(take(x, read))
 
     Hf = jax.vmap(weighted_hessian_of_f)(X, stage_u, weights[:, :n])  # (4 N, r, r)
-    Hl = jax.vmap(jax.hessian(cost.running_cost))(X, stage_t)
+    Hl = jax.vmap(jax.hessian(cost.running_cost))(X, stage_t, stage_u)
     H = per_stage(_widen(_widen(Hf, read, n, 1), read, n, 2) + weights[:, n, None, None] * Hl)
     T = H[:, 0] + sum(jax.vmap(congruence)(S[i], H[:, i]) for i in range(1, 4))
     omega_f = jax.hessian(cost.terminal_cost)(x_f, t_f)

@@ -43,8 +43,15 @@ import numpy as np
 from asap._validation import as_positive, as_symmetric, as_vector
 from asap.adjoint import adjoints
 from asap.compilation import jit
-from asap.cost import Cost, QuadraticTrackingCost
-from asap.insertion import QuadraticModel, first_order_action, local_model, second_order_action
+from asap.cost import Cost, QuadraticTrackingCost, as_signal
+from asap.insertion import (
+    QuadraticModel,
+    control_cost_model,
+    first_order_action,
+    local_model,
+    second_order_action,
+    with_control_cost,
+)
 from asap.prediction import rollout_costs
 from asap.realtime import RealtimeMixin
 from asap.search import (
@@ -252,6 +259,11 @@ class SAC(RealtimeMixin):
         beta of the application-time criterion ``||u|| + dJ/dlambda + (t - t0)^beta``.
     desired_sensitivity:
         First order only: ``alpha_d = desired_sensitivity * J(u1)`` (gamma < 0).
+    reference_input:
+        ``u_r``: the input ``R`` pulls the action toward, ``1/2 (u - u_r)^T R (u - u_r)``
+        in (10) and in first order's action (a constant vector or a function of ``t``;
+        default zero, the paper's). A hover thrust, say: without it ``R`` pulls a
+        quadrotor's action toward zero thrust.
     input_map:
         An actuator map ``u -> u`` (jittable, idempotent): what the plant can realise of
         a command, such as the robotic fish's projection onto its reachable inputs. The
@@ -277,6 +289,7 @@ class SAC(RealtimeMixin):
         nominal: NominalMode | np.ndarray = "zero",
         desired_sensitivity: float = -5.0,
         input_map: Callable[[jax.Array], jax.Array] | None = None,
+        reference_input=None,
     ) -> None:
         if not isinstance(system, System):
             raise TypeError(f"system must be an asap.System, got {type(system).__name__}")
@@ -286,7 +299,12 @@ class SAC(RealtimeMixin):
             raise ValueError(
                 f"cost has {cost.n_states} states but system has {system.n_states}"
             )
-        cost.check(system.n_states)
+        cost.check(system.n_states, system.n_inputs)
+        if isinstance(cost, QuadraticTrackingCost) and cost.n_inputs not in (None, system.n_inputs):
+            raise ValueError(
+                f"cost's control_weight is for {cost.n_inputs} inputs but system has "
+                f"{system.n_inputs}"
+            )
         if input_map is not None and not callable(input_map):
             raise TypeError(f"input_map must be callable, got {input_map!r}")
         if order not in (1, 2):
@@ -342,6 +360,9 @@ class SAC(RealtimeMixin):
         self.system = system
         self.cost = cost
         self.input_map = input_map
+        self.reference_input = None if reference_input is None else as_signal(
+            "reference_input", reference_input, system.n_inputs
+        )
         self.horizon = horizon_steps * dt
         self.ts = ts
         self.order = int(order)
@@ -411,15 +432,42 @@ class SAC(RealtimeMixin):
         h = jax.vmap(lambda x: system.input_matrix(x, theta))(xs)  # (N+1, n, m)
         h_rho = jnp.einsum("knm,kn->km", h, rho)
         lam_max = s.duration_steps[0] * dt
+        # a running cost that reads the control, and a reference input for R, add terms
+        # to (6), (8) and (10) (asap.insertion); without them the programs are the paper's
+        control_cost = cost.depends_on_control
+        if control_cost:
+            extra = jax.vmap(
+                lambda t, x, u: control_cost_model(system, cost, theta, t, x, u)
+            )(times, xs, u1)
+            h_grad = h_rho + extra.gradient  # the Hamiltonian's gradient in u at u1
+        else:
+            extra, h_grad = None, h_rho
+        pull = None
+        if self.reference_input is not None:
+            pull = jax.vmap(lambda t: R @ self.reference_input(t))(times)  # R u_r(t)
+
+        def cost_change(k, u):  # (6'): the first-order change of a needle of value u at k
+            change = jnp.sum(h_rho[k] * (u - u1[k]))
+            if control_cost:
+                change = change + cost.running_cost(xs[k], times[k], u) - cost.running_cost(
+                    xs[k], times[k], u1[k]
+                )
+            return change
 
         if second:
             model = jax.vmap(
                 lambda t, x, u, r, o, hh: local_model(system, cost, theta, t, x, u, r, o, hh)
             )(times, xs, u1, rho, omega, h)
+            if control_cost:
+                model = jax.vmap(with_control_cost)(model, extra, u1)
             gamma, delta = model.gamma, model.delta
 
             def action(k, lam):
-                return second_order_action(gamma[k], delta[k], h_rho[k], R, lam)
+                return second_order_action(
+                    gamma[k], delta[k], h_grad[k], R, lam,
+                    control_hessian=None if extra is None else extra.hessian[k],
+                    u1=u1[k], reference_pull=None if pull is None else pull[k],
+                )
 
             schedule, regularised = jax.vmap(lambda k: action(k, lam_max))(jnp.arange(N + 1))
         else:
@@ -427,15 +475,28 @@ class SAC(RealtimeMixin):
             alpha_d = s.desired_sensitivity * J0
 
             def action(k, lam):
-                return first_order_action(h_rho[k], u1[k], R, alpha_d), jnp.asarray(False)
+                return first_order_action(
+                    h_grad[k], u1[k], R, alpha_d, None if pull is None else pull[k]
+                ), jnp.asarray(False)
 
-            schedule = jax.vmap(lambda hr, u: first_order_action(hr, u, R, alpha_d))(h_rho, u1)
+            if pull is None:
+                schedule = jax.vmap(
+                    lambda hr, u: first_order_action(hr, u, R, alpha_d)
+                )(h_grad, u1)
+            else:
+                schedule = jax.vmap(
+                    lambda hr, u, p: first_order_action(hr, u, R, alpha_d, p)
+                )(h_grad, u1, pull)
             regularised = jnp.zeros(N + 1, dtype=bool)
 
         saturated = jnp.clip(schedule, lower, upper)
-        # (6) is rho^T h (u - u1) for a control-affine model, and (8) the exact
-        # quadratic above: neither needs another pass through the dynamics
-        grad = jnp.sum(h_rho * (saturated - u1), axis=1)
+        # (6) is rho^T h (u - u1) for a control-affine model (plus the control cost's
+        # change), and (8) the exact quadratic above: neither needs another pass through
+        # the dynamics
+        if control_cost:
+            grad = jax.vmap(cost_change)(jnp.arange(N + 1), saturated)
+        else:
+            grad = jnp.sum(h_rho * (saturated - u1), axis=1)
         if second:
             hess = jax.vmap(QuadraticModel.__call__)(model, saturated)
         else:
@@ -458,7 +519,7 @@ class SAC(RealtimeMixin):
                 system, cost, theta, t0, k_tau, xs[k_tau], nominal_controls, n_steps, u, dt,
                 tail0[k_tau],
             )
-            predicted = lam * jnp.sum(h_rho[k_tau] * (u - u1[k_tau]))
+            predicted = lam * cost_change(k_tau, u)
             if second:
                 at_tau = jax.tree_util.tree_map(lambda a: a[k_tau], model)
                 predicted = predicted + 0.5 * lam**2 * at_tau(u)

@@ -1,12 +1,20 @@
-"""Costs of eq. (3): ``J = int l(x, t) dt + m(x(t_f))``.
+"""Costs of eq. (3): ``J = int l(x, u, t) dt + m(x(t_f))``.
 
-A cost is a pair of plain JAX functions. [`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost]
-is the tracking cost of the paper's studies, ``l = 1/2 e^T Q e``, ``m = 1/2 e^T P e`` with
-``e = x - x_d(t)`` (angles optionally wrapped to (-pi, pi]).
+A cost is a pair of plain JAX functions. The running cost may depend on the control
+(``running(x, u, t)``, a reward's ``u^2`` term) or not (``running(x, t)``, the paper's
+form). [`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost] is the tracking cost of
+the paper's studies, ``l = 1/2 e^T Q e``, ``m = 1/2 e^T P e`` with ``e = x - x_d(t)``
+(angles optionally wrapped to (-pi, pi]), plus an optional control term
+``1/2 (u - u_d)^T W (u - u_d)``.
+
+The control term changes the mode insertion gradient and Hessian, (6) and (8), and the
+action (10); [`asap.insertion`][asap.insertion] derives the terms it adds. A cost that
+does not read the control adds none of them (its programs are the paper's).
 """
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -16,8 +24,60 @@ import numpy as np
 
 from asap._validation import as_symmetric
 
-RunningCost = Callable[[jax.Array, jax.Array], jax.Array]
+RunningCost = Callable[..., jax.Array]  # (x, t) -> l, or (x, u, t) -> l
 TerminalCost = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+def reads_control(running: Callable) -> bool:
+    """Whether a running cost is written ``running(x, u, t)`` (three positional
+    parameters) rather than ``running(x, t)``.
+
+    Raises
+    ------
+    TypeError
+        For a signature with neither two nor three positional parameters.
+    """
+    try:
+        params = inspect.signature(running).parameters.values()
+    except (TypeError, ValueError):  # a builtin or C function: take the paper's form
+        return False
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    required = [p for p in positional if p.default is p.empty]
+    if any(p.kind is p.VAR_POSITIONAL for p in params):
+        return False
+    if len(required) == 3 or (len(required) < 3 <= len(positional)):
+        return True
+    if len(required) == 2 or len(positional) == 2:
+        return False
+    raise TypeError(
+        "running must be running(x, t) or running(x, u, t), got a function of "
+        f"{len(positional)} positional argument(s)"
+    )
+
+
+def as_signal(name: str, value, size: int) -> Callable[[jax.Array], jax.Array]:
+    """``value`` as a function of time returning ``(size,)``: a constant vector, a
+    function, or ``None`` for zero."""
+    if value is None:
+        value = np.zeros(size)
+    if callable(value):
+        fn = value
+    else:
+        try:
+            const = jnp.asarray(np.broadcast_to(np.asarray(value, dtype=np.float64), (size,)))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name} must be a function of t or hold {size} numbers, "
+                             f"got {value!r}") from exc
+
+        def fn(t, _c=const):
+            return _c
+
+    v = fn(jnp.asarray(0.0))
+    if jnp.shape(v) != (size,):
+        raise ValueError(f"{name}(t) must return shape ({size},), got {jnp.shape(v)}")
+    if not bool(jnp.all(jnp.isfinite(v))):
+        raise ValueError(f"{name}(0) must be finite, got {np.asarray(v)}")
+    return fn
 
 
 def wrap_angle(a: jax.Array) -> jax.Array:
@@ -27,10 +87,13 @@ def wrap_angle(a: jax.Array) -> jax.Array:
 
 @dataclass(frozen=True, eq=False)
 class Cost:
-    """A general cost: ``running(x, t) -> l`` and ``terminal(x, t) -> m``, eq. (3).
+    """A general cost: ``running(x, t) -> l`` (or ``running(x, u, t) -> l``) and
+    ``terminal(x, t) -> m``, eq. (3).
 
     ``terminal`` defaults to zero. Both must be scalar, twice differentiable JAX
-    functions (second-order SAC uses their Hessians, eq. (9)).
+    functions (second-order SAC uses their Hessians, eq. (9)). A running cost that reads
+    the control must be twice differentiable in it too; second-order SAC's action (10)
+    is then exact where it is quadratic in ``u`` (a Newton step on it elsewhere).
     """
 
     running: RunningCost
@@ -38,11 +101,27 @@ class Cost:
 
     def __post_init__(self) -> None:
         if not callable(self.running):
-            raise TypeError("running must be callable l(x, t)")
+            raise TypeError("running must be callable l(x, t) or l(x, u, t)")
         if self.terminal is not None and not callable(self.terminal):
             raise TypeError("terminal must be callable m(x, t) or None")
+        object.__setattr__(self, "_reads_control", reads_control(self.running))
 
-    def running_cost(self, x: jax.Array, t: jax.Array) -> jax.Array:
+    @property
+    def depends_on_control(self) -> bool:
+        """Whether the running cost reads the control (``running(x, u, t)``)."""
+        return bool(self._reads_control)
+
+    def running_cost(self, x: jax.Array, t: jax.Array, u: jax.Array | None = None) -> jax.Array:
+        """``l(x, u, t)``: the running cost at a state, a time and a control.
+
+        ``u`` may be left out for a cost that does not read it.
+        """
+        if self._reads_control:
+            if u is None:
+                raise TypeError(
+                    "this running cost reads the control: call running_cost(x, t, u)"
+                )
+            return self.running(x, u, t)
         return self.running(x, t)
 
     def terminal_cost(self, x: jax.Array, t: jax.Array) -> jax.Array:
@@ -53,28 +132,40 @@ class Cost:
     def reference(self, t: jax.Array) -> jax.Array | None:  # pragma: no cover - overridden
         return None
 
-    def check(self, n_states: int) -> None:
-        """Check that the cost maps an ``(n,)`` state and a time to a floating-point scalar."""
+    def check(self, n_states: int, n_inputs: int | None = None) -> None:
+        """Check that the cost maps an ``(n,)`` state, a time (and an ``(m,)`` control, if
+        it reads one) to a floating-point scalar."""
         x = jnp.zeros(n_states)
-        for label, fn in (("running", self.running_cost), ("terminal", self.terminal_cost)):
+        u = None if n_inputs is None else jnp.zeros(n_inputs)
+        if self._reads_control and u is None:
+            raise TypeError("this running cost reads the control: give n_inputs to check it")
+
+        def running(xx, tt):
+            return self.running_cost(xx, tt, u)
+
+        signature = "(x, u, t)" if self._reads_control else "(x, t)"
+        for label, fn, args in (("running", running, signature),
+                                ("terminal", self.terminal_cost, "(x, t)")):
             try:
                 val = fn(x, jnp.asarray(0.0))
             except Exception as exc:  # noqa: BLE001 - re-raised with context
-                raise TypeError(
-                    f"cost.{label}(x, t) failed on x of shape ({n_states},): {exc}"
-                ) from exc
+                shapes = f"x of shape ({n_states},)" + (
+                    f", u of shape ({n_inputs},)" if label == "running" and u is not None else ""
+                )
+                raise TypeError(f"cost.{label}{args} failed on {shapes}: {exc}") from exc
             if jnp.shape(val) != ():
-                raise ValueError(f"cost.{label}(x, t) must return a scalar, got {jnp.shape(val)}")
+                raise ValueError(f"cost.{label}{args} must return a scalar, got {jnp.shape(val)}")
             if not jnp.issubdtype(jnp.asarray(val).dtype, jnp.floating):
                 raise TypeError(
-                    f"cost.{label}(x, t) must return a floating-point scalar, got "
+                    f"cost.{label}{args} must return a floating-point scalar, got "
                     f"{jnp.asarray(val).dtype}"
                 )
 
 
 
 class QuadraticTrackingCost(Cost):
-    """``l = 1/2 e^T Q e``, ``m = 1/2 e^T P e``, ``e = x - reference(t)``.
+    """``l = 1/2 e^T Q e [+ 1/2 (u - u_d)^T W (u - u_d)]``, ``m = 1/2 e^T P e``,
+    ``e = x - reference(t)``.
 
     Parameters
     ----------
@@ -87,6 +178,17 @@ class QuadraticTrackingCost(Cost):
         vector is accepted too.
     angle_states:
         Indices of states whose error is wrapped to (-pi, pi] (e.g. a pendulum angle).
+
+    Other Parameters
+    ----------------
+    control_weight:
+        ``W``, symmetric positive semidefinite ``(m, m)`` (a vector is a diagonal): a
+        running cost on the control, such as a reward's ``u^2`` term. ``None`` (default):
+        the paper's cost, which does not read the control (SAC's ``R`` then weighs the
+        action alone).
+    control_reference:
+        ``u_d``: the control the weight pulls toward, a vector or a function of ``t``
+        (e.g. a hover thrust); default zero.
     """
 
     def __init__(
@@ -96,6 +198,8 @@ class QuadraticTrackingCost(Cost):
         reference: Callable[[jax.Array], jax.Array] | Sequence[float] | np.ndarray,
         *,
         angle_states: Sequence[int] = (),
+        control_weight=None,
+        control_reference: Callable[[jax.Array], jax.Array] | Sequence[float] | None = None,
     ) -> None:
         try:
             Qm = np.asarray(Q, dtype=np.float64)
@@ -136,11 +240,37 @@ class QuadraticTrackingCost(Cost):
         mask = np.zeros(n, dtype=bool)
         mask[list(angles)] = True
         self._angle_mask = mask
-        running = self._quadratic_form(Qm)
+        state_part = self._quadratic_form(Qm)
         terminal = self._quadratic_form(Pm)
+        self.control_weight = None
+        self.n_inputs = None
+        if control_weight is None:
+            if control_reference is not None:
+                raise ValueError("control_reference needs a control_weight")
+            running = state_part
+        else:
+            try:
+                Wv = np.asarray(control_weight, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise TypeError(
+                    f"control_weight must be numbers, got {control_weight!r}"
+                ) from exc
+            m = Wv.shape[0] if Wv.ndim >= 1 else 1
+            W = as_symmetric("control_weight", Wv, m, definite=False)
+            u_d = as_signal("control_reference", control_reference, m)
+            weight = jnp.asarray(W)
+
+            def running(x, u, t):
+                du = u - u_d(t)
+                return state_part(x, t) + 0.5 * du @ weight @ du
+
+            self.control_weight = W
+            self.n_inputs = m
+            self._control_reference = u_d
 
         object.__setattr__(self, "running", running)
         object.__setattr__(self, "terminal", terminal)
+        object.__setattr__(self, "_reads_control", control_weight is not None)
 
     def _quadratic_form(self, W: np.ndarray):
         """``(x, t) -> 1/2 e^T W e``.

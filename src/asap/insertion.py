@@ -8,6 +8,27 @@ derivative for that placement, see the paper notes),
 
 Because ``f = g + h u`` is affine in ``u``, (8) is a quadratic function of ``u``. Its
 Hessian is ``Gamma`` and minus its gradient at ``u = 0`` is ``Delta`` of eq. (10).
+
+**A running cost that reads the control**, ``l(x, u, t)``. With the Hamiltonian
+``H(x, u, rho) = l(x, u) + rho^T f(x, u)`` and ``V`` the cost-to-go under ``u1``,
+``dJ/dlambda`` is ``H(u) - H(u1)`` at the end of the needle, on ``grad V``; its derivative
+along the needle's flow ``xdot = f(u)``, with the HJB equation's
+``d/dt grad V = -dl1/dx^T - A1^T rho - Omega f1`` (``u1`` fixed), is (8) plus the terms in
+the control cost:
+
+    (6') = rho^T (f(u) - f(u1)) + l(x, u, t) - l(x, u1, t)
+    (8') = (8) + (dl/dx(x, u, t) - dl/dx(x, u1, t)) f(u) + d/dt (l(x, u, t) - l(x, u1, t))
+
+(for ``l`` free of ``u`` both reduce to the paper's). The action (10) then minimises
+``lambda (6') + lambda^2 / 2 (8') + 1/2 (u - u_r)^T R (u - u_r)``: with the second-order
+expansions of ``l(x, u)`` (gradient ``g_l``, Hessian ``H_l`` at ``u1``) and of the terms
+added to (8), exact when ``l`` is quadratic in ``u``,
+
+    (lambda^2/2 Gamma' + lambda H_l + R) u
+        = lambda^2/2 Delta' - lambda (h^T rho + g_l - H_l u1) + R u_r.
+
+[`control_cost_model`][asap.insertion.control_cost_model] computes ``g_l``, ``H_l`` and the
+expansion of (8')'s added term; a cost that does not read ``u`` skips it all.
 [`insertion_hessian`][asap.insertion.insertion_hessian] evaluates (8) as printed;
 [`local_model`][asap.insertion.local_model] writes it as that quadratic, from the derivation in its
 docstring, and the tests check the two against each other (and the printed closed form of (10)
@@ -26,9 +47,15 @@ from asap.cost import Cost
 from asap.system import System
 
 
-def insertion_gradient(system: System, theta, x, u1, u, rho) -> jax.Array:
-    """Eq. (6): ``rho^T (f(x, u) - f(x, u1))``."""
-    return rho @ (system.f(x, u, theta) - system.f(x, u1, theta))
+def insertion_gradient(
+    system: System, theta, x, u1, u, rho, cost: Cost | None = None, t=None
+) -> jax.Array:
+    """Eq. (6): ``rho^T (f(x, u) - f(x, u1))``, plus ``l(x, u, t) - l(x, u1, t)`` for a
+    ``cost`` that reads the control (6')."""
+    value = rho @ (system.f(x, u, theta) - system.f(x, u1, theta))
+    if cost is not None and cost.depends_on_control:
+        value = value + cost.running_cost(x, t, u) - cost.running_cost(x, t, u1)
+    return value
 
 
 def insertion_hessian(
@@ -36,8 +63,10 @@ def insertion_hessian(
 ) -> jax.Array:
     """Eq. (8) for a needle of value ``u`` starting at ``t`` on the nominal trajectory.
 
-    ``(f2 - f1)^T Omega (f2 - f1) + rho^T (A2 f2 + A1 f1 - 2 A1 f2) - dl/dx (f2 - f1)``
-    with ``A = df/dx``; the products ``A f`` are Jacobian-vector products.
+    ``(f2 - f1)^T Omega (f2 - f1) + rho^T (A2 f2 + A1 f1 - 2 A1 f2) + dl2/dx f2 + dl1/dx
+    f1 - 2 dl1/dx f2`` with ``A = df/dx`` and ``dl_i/dx`` at ``u_i``: (8') of the module
+    notes, which is the paper's ``... - dl/dx (f2 - f1)`` when ``l`` does not read ``u``.
+    The products ``A f`` are Jacobian-vector products.
     """
     f = system.f
 
@@ -49,9 +78,16 @@ def insertion_hessian(
     a2f2 = jax.jvp(f_of_x(u), (x,), (f2,))[1]
     a1f1 = jax.jvp(f_of_x(u1), (x,), (f1,))[1]
     a1f2 = jax.jvp(f_of_x(u1), (x,), (f2,))[1]
-    dl = jax.grad(cost.running_cost)(x, t)
+    dl1 = jax.grad(cost.running_cost)(x, t, u1)
+    dl2 = jax.grad(cost.running_cost)(x, t, u)
     df = f2 - f1
-    return df @ omega @ df + rho @ (a2f2 + a1f1 - 2.0 * a1f2) - dl @ df
+    value = df @ omega @ df + rho @ (a2f2 + a1f1 - 2.0 * a1f2) + dl2 @ f2 + dl1 @ f1 - 2.0 * (
+        dl1 @ f2
+    )
+    if cost.depends_on_control:  # the control cost's own change in time along the needle
+        dt_l = jax.grad(cost.running_cost, argnums=1)
+        value = value + dt_l(x, t, u) - dt_l(x, t, u1)
+    return value
 
 
 class QuadraticModel(NamedTuple):
@@ -94,10 +130,54 @@ def local_model(
     W, a1_rho = jax.jacfwd(adjoint_rate, has_aux=True)(u1)  # (n, m), (n,)
     f1 = system.f(x, u1, theta)
     M = congruence(h, omega) + matmul(W.T, h)
-    b = transpose_times(W, f1) - transpose_times(h, a1_rho + jax.grad(cost.running_cost)(x, t))
+    dl1 = jax.grad(cost.running_cost)(x, t, u1)
+    b = transpose_times(W, f1) - transpose_times(h, a1_rho + dl1)
     gamma = M + M.T
     offset = jnp.sum(u1 * matvec(M, u1)) - jnp.sum(b * u1)
     return QuadraticModel(gamma, matvec(gamma, u1) - b, offset)
+
+
+class ControlCostModel(NamedTuple):
+    """What a running cost that reads the control adds at one time: the second-order
+    expansions about ``u1`` of ``l(x, u)`` (in (6')) and of (8')'s added term."""
+
+    gradient: jax.Array  # g_l = dl/du at u1, (m,)
+    hessian: jax.Array  # H_l = d2l/du2 at u1, (m, m)
+    hessian_gradient: jax.Array  # d/du at u1 of what (8') adds to (8), (m,)
+    hessian_hessian: jax.Array  # d2/du2 of it at u1, (m, m)
+
+
+def control_cost_model(system: System, cost: Cost, theta, t, x, u1) -> ControlCostModel:
+    """The expansions of [`ControlCostModel`][asap.insertion.ControlCostModel] at one time
+    (the module notes); exact when ``l`` is quadratic in ``u``."""
+
+    def cost_of(u):
+        return cost.running_cost(x, t, u)
+
+    dl1 = jax.grad(cost.running_cost)(x, t, u1)
+    dt_l = jax.grad(cost.running_cost, argnums=1)
+    dt_l1 = dt_l(x, t, u1)
+
+    def added(u):  # (dl/dx(x, u) - dl/dx(x, u1)) f(x, u) + d/dt (l(x, u) - l(x, u1))
+        dx = (jax.grad(cost.running_cost)(x, t, u) - dl1) @ system.f(x, u, theta)
+        return dx + dt_l(x, t, u) - dt_l1
+
+    return ControlCostModel(
+        gradient=jax.grad(cost_of)(u1),
+        hessian=jax.hessian(cost_of)(u1),
+        hessian_gradient=jax.grad(added)(u1),
+        hessian_hessian=jax.hessian(added)(u1),
+    )
+
+
+def with_control_cost(model: QuadraticModel, extra: ControlCostModel, u1) -> QuadraticModel:
+    """(8) as a quadratic in ``u`` with (8')'s added term in it: ``Gamma' = Gamma + H_E``,
+    ``Delta' = Delta - g_E + H_E u1`` (``g_E``, ``H_E`` its expansion, zero at ``u1``)."""
+    g, H = extra.hessian_gradient, extra.hessian_hessian
+    gamma = model.gamma + 0.5 * (H + H.T)
+    delta = model.delta - g + matvec(H, u1)
+    offset = model.offset - jnp.sum(g * u1) + 0.5 * jnp.sum(u1 * matvec(H, u1))
+    return QuadraticModel(gamma, delta, offset)
 
 
 def quadratic_model(system: System, cost: Cost, theta, t, x, u1, rho, omega):
@@ -125,34 +205,54 @@ def symmetric_eigen(M: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.linalg.eigh(M)
 
 
-def second_order_action(gamma, delta, h_rho, R, duration):
+def second_order_action(
+    gamma, delta, h_rho, R, duration, control_hessian=None, u1=None, reference_pull=None
+):
     """Eq. (10): ``(l^2/2 Gamma + R)^-1 (l^2/2 Delta - l h^T rho)`` with ``l = duration``.
 
-    Where ``l^2/2 Gamma + R`` is not positive definite the local model has no
-    minimiser; its eigenvalues below the smallest eigenvalue of ``R`` are then raised
-    to it (the model is convexified along its directions of negative curvature, which
-    keeps the first-order descent direction there). Returns ``(u, regularised)``.
+    For a running cost that reads the control, ``h_rho`` is the Hamiltonian's gradient in
+    ``u`` at ``u1`` (``h^T rho + g_l``) and ``control_hessian`` is ``H_l``: the action is
+    then ``(l^2/2 Gamma + l H_l + R)^-1 (l^2/2 Delta - l (h^T rho + g_l - H_l u1) + R u_r)``
+    (the module notes), with ``reference_pull = R u_r`` for a reference input ``u_r``.
+
+    Where the matrix is not positive definite the local model has no minimiser; its
+    eigenvalues below the smallest eigenvalue of ``R`` are then raised to it (the model
+    is convexified along its directions of negative curvature, which keeps the
+    first-order descent direction there). Returns ``(u, regularised)``.
     """
     half_l2 = 0.5 * duration**2
     M = half_l2 * gamma + R
+    if control_hessian is not None:
+        M = M + duration * control_hessian
     M = 0.5 * (M + M.T)
     eig, vec = symmetric_eigen(M)
     floor = jnp.min(symmetric_eigen(R)[0])
     regularised = eig[0] <= 1e-9 * floor
     eig = jnp.where(eig <= 1e-9 * floor, jnp.maximum(eig, floor), eig)
     rhs = half_l2 * delta - duration * h_rho
+    if control_hessian is not None:
+        rhs = rhs + duration * matvec(control_hessian, u1)
+    if reference_pull is not None:
+        rhs = rhs + reference_pull
     u = matvec(vec, transpose_times(vec, rhs) / eig)
     return u, regularised
 
 
-def first_order_action(h_rho, u1, R, desired_sensitivity):
+def first_order_action(h_rho, u1, R, desired_sensitivity, reference_pull=None):
     """First-order SAC (Ansari & Murphey 2016):
 
     ``u2* = (Lambda + R)^-1 (Lambda u1 + h^T rho alpha_d)``, ``Lambda = h^T rho rho^T h``,
-    the minimiser of ``1/2 (dJ/dlambda(u) - alpha_d)^2 + 1/2 u^T R u``.
+    the minimiser of ``1/2 (dJ/dlambda(u) - alpha_d)^2 + 1/2 u^T R u``. With a reference
+    input ``u_r`` the penalty is ``1/2 (u - u_r)^T R (u - u_r)`` and ``reference_pull =
+    R u_r`` joins the right-hand side; for a running cost that reads the control,
+    ``h_rho`` is the Hamiltonian's gradient in ``u`` at ``u1`` (``dJ/dlambda`` linearised
+    about ``u1``).
     """
     lam = jnp.outer(h_rho, h_rho)
-    return symmetric_solve(lam + R, matvec(lam, u1) + h_rho * desired_sensitivity)
+    rhs = matvec(lam, u1) + h_rho * desired_sensitivity
+    if reference_pull is not None:
+        rhs = rhs + reference_pull
+    return symmetric_solve(lam + R, rhs)
 
 
 def symmetric_solve(M: jax.Array, b: jax.Array) -> jax.Array:

@@ -16,11 +16,11 @@ from asap.system import System
 
 
 def extended_field(system: System, cost: Cost, theta):
-    """``(x, t, u) -> (f(x, u, theta), l(x, t))``: the state's rate and the running
+    """``(x, t, u) -> (f(x, u, theta), l(x, u, t))``: the state's rate and the running
     cost's, integrated together so that the cost (3) has the prediction's accuracy."""
 
     def field(x, t, u):
-        return jnp.concatenate([system.f(x, u, theta), cost.running_cost(x, t)[None]])
+        return jnp.concatenate([system.f(x, u, theta), cost.running_cost(x, t, u)[None]])
 
     return field
 

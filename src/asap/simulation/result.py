@@ -309,9 +309,16 @@ def build_result(
     K = xs.shape[0]
     all_times = np.arange(K + 1) * ts
     states_all = np.concatenate([np.asarray(x0)[None], xs], axis=0)
-    running = np.asarray(
-        jax.vmap(cost.running_cost)(jnp.asarray(states_all), jnp.asarray(all_times))
-    )
+    # the control held from each sample on; the last state, after the run, keeps the
+    # last control (for a cost that reads it)
+    controls_all = np.asarray(controls)
+    if controls_all.shape[0]:
+        controls_all = np.concatenate([controls_all, controls_all[-1:]], axis=0)
+    else:
+        controls_all = np.zeros((1, plant.n_inputs))
+    running = np.asarray(jax.vmap(cost.running_cost)(
+        jnp.asarray(states_all), jnp.asarray(all_times), jnp.asarray(controls_all)
+    ))
     ref = np.asarray(reference_trajectory(cost, jnp.asarray(all_times), plant.n_states))
     info = {k: np.asarray(v) for k, v in infos._asdict().items()} if hasattr(
         infos, "_asdict"
