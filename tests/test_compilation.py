@@ -113,8 +113,44 @@ def test_configure_cpu_errors(monkeypatch):
     jax.numpy.zeros(1).block_until_ready()  # the backend has started in this process
     monkeypatch.setenv("NPROC", "3")
     with pytest.raises(RuntimeError, match="before the process's first JAX computation"):
-        compilation.configure_cpu(2)
+        compilation.configure_cpu(2, restart=False)
     mode = compilation.cpu_configuration()["synchronous_dispatch"]
     with pytest.raises(RuntimeError, match="dispatch are fixed"):
-        compilation.configure_cpu(3, synchronous=not mode)
+        compilation.configure_cpu(3, synchronous=not mode, restart=False)
     compilation.configure_cpu(3, synchronous=mode)  # what is in effect: nothing to do
+
+
+RESTART_SCRIPT = """
+import json, sys
+import numpy as np
+import asap
+from asap.compilation import backend_started, configure_cpu, cpu_configuration
+sys.path.insert(0, sys.argv[1])
+from conftest import coupled_dynamics
+# the natural order: the model, a controller and a first plan, then the runtime
+system = asap.System(coupled_dynamics, 3, 2, {"a": 2.0, "b": 0.5}, input_bounds=(-2, 2))
+cost = asap.QuadraticTrackingCost([1.0, 0.2, 0.5], [2.0, 0.5, 1.0], [0.5, 0.0, 0.0])
+sac = asap.SAC(system, cost, horizon=1.0, ts=0.05, order=2)
+before = sac.plan(0.0, [0.3, -0.2, 0.1])
+assert backend_started()
+configure_cpu(1)
+after = sac.plan(0.0, [0.3, -0.2, 0.1])
+u = sac.step(0.0, [0.3, -0.2, 0.1])
+print(json.dumps({"cpu": cpu_configuration(),
+                  "same": bool(np.allclose(before.adjoint, after.adjoint, rtol=1e-12)),
+                  "u": [float(v) for v in u]}))
+"""
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA CPU runtime settings")
+def test_configure_cpu_after_the_first_computation_restarts_the_backend():
+    """The natural order (model first) used to raise: now the backend restarts with the
+    settings, and the controller built before goes on working with the same numbers."""
+    env = {k: v for k, v in os.environ.items() if k != "NPROC"}
+    done = subprocess.run([sys.executable, "-c", RESTART_SCRIPT, os.path.dirname(__file__)],
+                          capture_output=True, text=True, env=env, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["cpu"]["threads"] == 1 and out["cpu"]["threads_from"] == "NPROC"
+    assert out["cpu"]["synchronous_dispatch"] is True
+    assert out["same"] and all(np.isfinite(out["u"]))

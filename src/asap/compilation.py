@@ -65,6 +65,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax.extend.backend import clear_backends
 
 COMPILER_OPTIONS: dict[str, Any] = {
     "xla_cpu_use_fusion_emitters": False,
@@ -167,38 +168,49 @@ def enable_single_kernel_loops() -> bool:
     return True
 
 
-def configure_cpu(threads: int, synchronous: bool = True) -> None:
+def configure_cpu(threads: int, synchronous: bool = True, restart: bool = True) -> None:
     """Set up JAX's CPU backend for a process that runs one real-time control loop.
 
     ``threads`` sizes XLA's CPU thread pool: ``threads=1`` keeps a cycle on one thread.
     With ``synchronous`` (the default), JAX runs each CPU computation on the calling
     thread rather than handing it to a runtime thread (``jax_cpu_enable_async_dispatch``
     off): a control loop waits for every cycle's result anyway. See the module notes for
-    the measurements. XLA reads the pool's size from the ``NPROC`` environment variable
-    and JAX the dispatch mode when JAX starts its CPU backend, so this must be called
-    before the process's first JAX computation.
+    the measurements.
+
+    XLA reads the pool's size from the ``NPROC`` environment variable, and JAX the
+    dispatch mode, when JAX starts its CPU backend. Called before the process's first
+    JAX computation, this sets them for that start. Called after (building a
+    [`System`][asap.system.System] is a computation), it restarts the backend with them
+    (``restart``, the default): arrays made before stay valid, and the compiled programs
+    are compiled again on first use, so call it before timing anything.
 
     Raises
     ------
     ValueError
         If ``threads`` is not a positive integer or ``synchronous`` not a bool.
     RuntimeError
-        If JAX's backends have already started with other settings (the pool exists;
-        the call would have no effect).
+        With ``restart=False``, if JAX's backends have already started with other
+        settings (the call would have no effect).
     """
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
     if not isinstance(synchronous, bool):
         raise ValueError(f"synchronous must be True or False, got {synchronous!r}")
-    if backend_started():
-        if os.environ.get("NPROC") == str(threads) and _synchronous() == synchronous:
-            return
+    started = backend_started()
+    if started and os.environ.get("NPROC") == str(threads) and _synchronous() == synchronous:
+        return
+    if started and not restart:
         raise RuntimeError(
-            "configure_cpu must be called before the process's first JAX computation: "
-            "JAX's CPU backend has started and its thread pool and dispatch are fixed"
+            "JAX's CPU backend has started and its thread pool and dispatch are fixed: "
+            "call configure_cpu before the process's first JAX computation, or with "
+            "restart=True"
         )
     os.environ["NPROC"] = str(threads)
     jax.config.update("jax_cpu_enable_async_dispatch", not synchronous)
+    if started:
+        # a new CPU client reads NPROC again; programs compiled for the old one go
+        clear_backends()
+        jax.clear_caches()
 
 
 def _synchronous() -> bool:
