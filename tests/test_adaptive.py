@@ -91,3 +91,38 @@ def test_the_realtime_cycle_leaves_out_the_excitation_it_does_not_report():
     est = adaptive.estimator
     updated = est.update(state.estimator, x, state.controller.last_control)
     np.testing.assert_array_equal(info.excitation, est.excitation(updated))
+
+
+def test_adaptive_sac_offers_what_sac_offers(coupled_system, coupled_cost):
+    """plan() and set_params() as SAC has them: a plan with the current estimate and the
+    committed controls, and an estimation restarted from given parameters."""
+    from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
+
+    sac = asap.SAC(coupled_system, coupled_cost, 0.5, 0.05, order=1)
+    lp = LinearParameterisation(coupled_system)
+    adaptive = asap.AdaptiveSAC(sac, OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e3),
+                                                     ts=0.05))
+    x = [0.4, -0.3, 0.6]
+    plan = adaptive.plan(0.0, x)
+    np.testing.assert_allclose(plan.nominal_states[0], x)
+    # before any sample the estimate is the model's parameters: SAC's own plan
+    np.testing.assert_allclose(plan.adjoint, sac.plan(0.0, x).adjoint, rtol=1e-12)
+    for k in range(5):
+        adaptive.step(k * 0.05, np.asarray(x) + 0.01 * k)
+    moved = adaptive.estimate
+    plan = adaptive.plan(0.25, x)
+    np.testing.assert_allclose(plan.nominal_states[0], x)
+    # the committed controls of the loop, and its current estimate
+    np.testing.assert_array_equal(plan.nominal_controls, adaptive._state.controller.planned)
+    assert not np.allclose(moved, coupled_system.params)
+    np.testing.assert_array_equal(plan.adjoint, adaptive.plan(0.25, x, theta=moved).adjoint)
+    assert not np.allclose(plan.adjoint, adaptive.plan(0.25, x, theta=coupled_system.params)
+                           .adjoint)
+    adaptive.set_params([1.0, 0.1])
+    np.testing.assert_allclose(adaptive.estimate, [1.0, 0.1])
+    state = adaptive._state
+    np.testing.assert_allclose(state.controller.theta, [1.0, 0.1])
+    np.testing.assert_allclose(np.asarray(state.estimator.rls.P[0]), np.asarray(
+        adaptive.estimator.init([1.0, 0.1]).rls.P[0]))
+    with pytest.raises(ValueError, match="theta must have length 2"):
+        adaptive.set_params([1.0])

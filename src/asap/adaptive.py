@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap._validation import as_vector
-from asap.controller import SAC, ControllerState
+from asap.controller import SAC, ControllerState, Plan
 from asap.estimation import OnlineEstimator, OnlineState
 from asap.realtime import RealtimeMixin
 from asap.simulation import simulate
@@ -148,8 +148,34 @@ class AdaptiveSAC(RealtimeMixin):
 
     def step(self, t: float, x) -> np.ndarray:
         """The control to hold over ``[t, t + ts]``, after updating the estimates."""
-        t, x = self.controller._check_point(t, x)
+        t, x = self.controller.check_point(t, x)
         return self._realtime_step(t, x)
+
+    def plan(self, t0: float, x0, theta=None, nominal=None) -> Plan:
+        """The next cycle's diagnostics from ``(t0, x0)``, as [`SAC.plan`][asap.controller.SAC.plan]
+        gives them, with the current estimate (or ``theta``) and the committed controls.
+
+        The estimator is not updated: this is what SAC would plan with what the loop
+        knows now, not a cycle of the loop.
+        """
+        state = self._state
+        if state is None:
+            state = self.init_state()
+        if theta is None:
+            theta = self.estimator.estimate(state.estimator)
+        return self.controller.plan_state(self.sac_state(state), t0, x0, theta, nominal)
+
+    def set_params(self, theta) -> None:
+        """Restart the estimation from ``theta``: the estimate and SAC's model parameters
+        become ``theta`` and the covariance ``p0`` again; the committed controls stay."""
+        state = self._state
+        if state is None:
+            state = self.init_state()
+        theta = as_vector("theta", theta, self.system.n_params)
+        fresh = self.init_state(theta, adapt=bool(state.adapt))
+        self._state = fresh._replace(
+            controller=state.controller._replace(theta=jnp.asarray(theta))
+        )
 
     @property
     def estimate(self) -> np.ndarray:
@@ -160,6 +186,8 @@ class AdaptiveSAC(RealtimeMixin):
         return np.asarray(self.estimator.estimate(state.estimator))
 
     def reset(self, theta=None) -> None:
+        """Forget the last control and the committed actions, and restart the estimation
+        from ``theta`` (default the model's parameters)."""
         self._state = self.init_state(theta)
 
 

@@ -610,7 +610,9 @@ class SAC(RealtimeMixin):
         return state._replace(last_control=u)
 
     # ------------------------------------------------------------------ user API
-    def _check_point(self, t, x) -> tuple[jax.Array, jax.Array]:
+    def check_point(self, t, x) -> tuple[jax.Array, jax.Array]:
+        """``(t, x)`` as arrays, refused with a clear error if not finite or of the wrong
+        length."""
         x = as_vector("x", x, self.system.n_states)
         t = float(t)
         if not math.isfinite(t):
@@ -624,10 +626,15 @@ class SAC(RealtimeMixin):
         control (default: what this controller has committed so far, the default
         control elsewhere).
         """
-        t, x = self._check_point(t0, x0)
         state = self._state  # unpacked once: the property rebuilds the pytree
         if state is None:
             state = self.init_state()
+        return self.plan_state(state, t0, x0, theta, nominal)
+
+    def plan_state(self, state: ControllerState, t0: float, x0, theta=None, nominal=None) -> Plan:
+        """[`plan`][asap.controller.SAC.plan] from a given controller state (its committed
+        controls and parameters) rather than this controller's own."""
+        t, x = self.check_point(t0, x0)
         theta = state.theta if theta is None else jnp.asarray(
             as_vector("theta", theta, self.system.n_params)
         )
@@ -643,7 +650,7 @@ class SAC(RealtimeMixin):
 
         For a user's own real-time loop: call once per sampling period.
         """
-        t, x = self._check_point(t, x)
+        t, x = self.check_point(t, x)
         return self._realtime_step(t, x)
 
     def reset(self, theta=None) -> None:
