@@ -14,6 +14,12 @@
 """
 
 from asap.estimation._filters import FilterState, RegressionFilter, lowpass_coefficients
+from asap.estimation._implicit import (
+    ImplicitEstimator,
+    ImplicitFilterState,
+    ImplicitParameterisation,
+    ImplicitRegressionFilter,
+)
 from asap.estimation._online import OnlineEstimator, OnlineState
 from asap.estimation._parameterisation import (
     EstimatorGroup,
@@ -27,6 +33,10 @@ __all__ = [
     "DiscreteRLS",
     "EstimatorGroup",
     "FilterState",
+    "ImplicitEstimator",
+    "ImplicitFilterState",
+    "ImplicitParameterisation",
+    "ImplicitRegressionFilter",
     "LinearParameterisation",
     "NotLinearInParametersError",
     "OnlineEstimator",
