@@ -52,3 +52,45 @@ def test_step_through_the_packed_state_equals_the_pure_cycle(adaptive):
         jax.tree_util.tree_leaves(controller._state), jax.tree_util.tree_leaves(state), strict=True
     ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_changing_weights_or_parameters_compiles_nothing():
+    """R, the cost's weights and the model's parameters are part of the state: tuning
+    them between calls traces the model no more (a trace counter in the model) and
+    changes what the controller does."""
+    import jax.numpy as jnp
+
+    import asap
+
+    traces = []
+
+    def pendulum(x, u, theta):
+        traces.append(1)  # runs when JAX traces the model, not when it computes
+        return jnp.array([x[1], -theta[0] * jnp.sin(x[0]) + theta[1] * u[0]])
+
+    system = asap.System(pendulum, 2, 1, [9.81, 1.0], input_bounds=(-50.0, 50.0))
+    cost = asap.QuadraticTrackingCost([10.0, 1.0], [1.0, 0.0], [0.0, 0.0], angle_states=(0,))
+    for order in (1, 2):
+        sac = asap.SAC(system, cost, 0.5, 0.05, order=order, R=1.0)
+        x = [0.3, 0.1]  # near upright: unsaturated actions, which each weight moves
+        sac.step(0.0, x)
+        plan_first = sac.plan(0.05, x)
+        traced = len(traces)
+        controls = {}
+        for weight, Q, theta in ((0.1, None, None), (0.1, [50.0, 1.0], None),
+                            (0.1, [50.0, 1.0], [5.0, 2.0])):
+            sac.reset()
+            sac.set_weights(R=weight, Q=Q)
+            if theta is not None:
+                sac.set_params(theta)
+            sac.step(0.0, x)
+            key = (weight, None if Q is None else tuple(Q), theta is not None)
+            controls[key] = np.asarray(sac.plan(0.05, x).schedule)
+        assert len(traces) == traced, "a weight or parameter change compiled the cycle again"
+        schedules = [np.asarray(plan_first.schedule), *controls.values()]
+        for i in range(len(schedules)):  # each change acts on what SAC would do
+            for j in range(i):
+                assert not np.allclose(schedules[i], schedules[j]), (i, j)
+        assert not np.allclose(sac.plan(0.05, x).adjoint, plan_first.adjoint)
+        # the cost the controller integrates is the one it now plans with
+        assert np.allclose(sac.cost.Q, np.diag([50.0, 1.0]))

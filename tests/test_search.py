@@ -119,7 +119,7 @@ def test_the_committed_plan_recedes_by_one_sample_per_cycle(coupled_system, coup
     cycle = jax.jit(sac.cycle)
     x = jnp.array([0.4, -0.3, 0.6])
     for k in range(4):
-        plan = sac._plan(state.theta, jnp.asarray(k * sac.ts), x, state.planned)
+        plan = sac.plan_state(state, k * sac.ts, x)
         new_state, u, _ = cycle(state, k * sac.ts, x)
         np.testing.assert_array_equal(u, plan.controls[0])
         # what is committed beyond this sample moves up by one sample

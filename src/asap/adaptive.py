@@ -165,6 +165,15 @@ class AdaptiveSAC(RealtimeMixin):
             theta = self.estimator.estimate(state.estimator)
         return self.controller.plan_state(self.sac_state(state), t0, x0, theta, nominal)
 
+    def set_weights(self, R=None, Q=None, P=None, control_weight=None) -> None:
+        """Change SAC's weights from the next cycle on without compiling
+        ([`SAC.set_weights`][asap.controller.SAC.set_weights]); the estimation goes on."""
+        self.controller.set_weights(R=R, Q=Q, P=P, control_weight=control_weight)
+        state = self._state
+        if state is not None:
+            weights = self.controller.init_state().weights
+            self._state = state._replace(controller=state.controller._replace(weights=weights))
+
     def set_params(self, theta) -> None:
         """Restart the estimation from ``theta``: the estimate and SAC's model parameters
         become ``theta`` and the covariance ``p0`` again; the committed controls stay."""

@@ -150,6 +150,15 @@ class Plan(NamedTuple):
     simulated_cost_change: jax.Array
 
 
+class SACWeights(NamedTuple):
+    """The weights a SAC controller synthesises with, carried in its state so that
+    changing them ([`SAC.set_weights`][asap.controller.SAC.set_weights]) compiles
+    nothing."""
+
+    R: jax.Array  # (m, m) the control weight of (10)
+    cost: object  # the cost's weights (asap.cost.Cost.weights), a pytree
+
+
 class ControllerState(NamedTuple):
     """What a controller carries from one cycle to the next.
 
@@ -161,6 +170,7 @@ class ControllerState(NamedTuple):
     theta: jax.Array  # the model parameters the controller predicts with
     last_control: jax.Array  # the control applied over the previous sample
     planned: jax.Array  # (N, m) the committed control over the next horizon
+    weights: SACWeights  # R and the cost's weights
 
 
 class CycleInfo(NamedTuple):
@@ -408,15 +418,17 @@ class SAC(RealtimeMixin):
         theta = jnp.asarray(as_vector("theta", theta, self.system.n_params))
         u_def = self.default_nominal()
         planned = jnp.broadcast_to(u_def, (self.settings.horizon_steps, self.system.n_inputs))
-        return ControllerState(theta=theta, last_control=u_def, planned=planned)
+        weights = SACWeights(jnp.asarray(self.R), self.cost.weights())
+        return ControllerState(theta=theta, last_control=u_def, planned=planned, weights=weights)
 
-    def _plan_impl(self, theta, t0, x0, nominal_controls) -> Plan:
+    def _plan_impl(self, theta, t0, x0, nominal_controls, weights: SACWeights) -> Plan:
         s = self.settings
-        system, cost = self.system, self.cost
+        system = self.system
+        cost = self.cost.with_weights(weights.cost)  # the same cost, its weights traced
         second = s.order == 2
         N = s.horizon_steps
         dt = s.dt
-        R = jnp.asarray(self.R)
+        R = weights.R
         lower, upper = jnp.asarray(system.lower), jnp.asarray(system.upper)
         times = t0 + dt * jnp.arange(N + 1)
         # the nominal control u1 at each grid point (the last point keeps the last step's)
@@ -571,7 +583,7 @@ class SAC(RealtimeMixin):
 
     def cycle(self, state: ControllerState, t, x) -> tuple[ControllerState, jax.Array, CycleInfo]:
         """One pure, jittable controller cycle: ``(state, t, x) -> (state, u, info)``."""
-        plan = self._plan_impl(state.theta, t, x, state.planned)
+        plan = self._plan_impl(state.theta, t, x, state.planned, state.weights)
         state = self.advance(state, plan)
         u = plan.applied_control
         if self.input_map is not None:
@@ -643,7 +655,7 @@ class SAC(RealtimeMixin):
         else:
             u1 = jnp.asarray(as_vector("nominal", nominal, self.system.n_inputs))
             controls = jnp.broadcast_to(u1, state.planned.shape)
-        return self._plan(theta, t, x, controls)
+        return self._plan(theta, t, x, controls, state.weights)
 
     def step(self, t: float, x) -> np.ndarray:
         """The control to hold over ``[t, t + ts]`` from the measured state ``x``.
@@ -656,6 +668,29 @@ class SAC(RealtimeMixin):
     def reset(self, theta=None) -> None:
         """Forget the last control; optionally set the model parameters."""
         self._state = self.init_state(theta)
+
+    def set_weights(self, R=None, Q=None, P=None, control_weight=None) -> None:
+        """Change the control weight ``R`` and, for a
+        [`QuadraticTrackingCost`][asap.cost.QuadraticTrackingCost], its weights, from the
+        next cycle on, without compiling anything (the weights are part of the state).
+
+        The cost's structure stays: a diagonal weight stays diagonal (a full one needs a
+        new cost, and a new controller).
+        """
+        R_new = self.R if R is None else as_symmetric("R", R, self.system.n_inputs,
+                                                    definite=True)
+        cost = self.cost
+        if Q is not None or P is not None or control_weight is not None:
+            if not isinstance(cost, QuadraticTrackingCost):
+                raise TypeError("only a QuadraticTrackingCost has weights to set; the "
+                                f"cost is a {type(cost).__name__}")
+            cost = cost.replace_weights(Q=Q, P=P, control_weight=control_weight)
+        self.R, self.cost = R_new, cost
+        state = self._state
+        if state is not None:
+            self._state = state._replace(
+                weights=SACWeights(jnp.asarray(R_new), cost.weights())
+            )
 
     def set_params(self, theta) -> None:
         """Set the model parameters used from the next cycle on (e.g. new estimates)."""

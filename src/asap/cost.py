@@ -17,6 +17,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -80,6 +81,19 @@ def as_signal(name: str, value, size: int) -> Callable[[jax.Array], jax.Array]:
     return fn
 
 
+def _is_diagonal(W: np.ndarray) -> bool:
+    return bool(np.array_equal(W, np.diag(np.diag(W))))
+
+
+class CostWeights(NamedTuple):
+    """A quadratic cost's weights as its forms use them: the running and terminal state
+    weights (their diagonals where diagonal) and the control weight (or ``None``)."""
+
+    Q: jax.Array
+    P: jax.Array
+    W: jax.Array | None
+
+
 def wrap_angle(a: jax.Array) -> jax.Array:
     """Wrap an angle to (-pi, pi]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2.0 * jnp.pi)
@@ -131,6 +145,16 @@ class Cost:
 
     def reference(self, t: jax.Array) -> jax.Array | None:  # pragma: no cover - overridden
         return None
+
+    def weights(self):
+        """The cost's numeric weights as a pytree of arrays, which a controller carries in
+        its state so that changing them compiles nothing (none for a general cost)."""
+        return None
+
+    def with_weights(self, weights) -> Cost:
+        """The same cost with ``weights`` (as [`weights`][asap.cost.Cost.weights] gives
+        them; traced values allowed, nothing is checked)."""
+        return self
 
     def check(self, n_states: int, n_inputs: int | None = None) -> None:
         """Check that the cost maps an ``(n,)`` state, a time (and an ``(m,)`` control, if
@@ -240,14 +264,13 @@ class QuadraticTrackingCost(Cost):
         mask = np.zeros(n, dtype=bool)
         mask[list(angles)] = True
         self._angle_mask = mask
-        state_part = self._quadratic_form(Qm)
-        terminal = self._quadratic_form(Pm)
         self.control_weight = None
         self.n_inputs = None
+        self._control_reference = None
+        W = None
         if control_weight is None:
             if control_reference is not None:
                 raise ValueError("control_reference needs a control_weight")
-            running = state_part
         else:
             try:
                 Wv = np.asarray(control_weight, dtype=np.float64)
@@ -257,43 +280,92 @@ class QuadraticTrackingCost(Cost):
                 ) from exc
             m = Wv.shape[0] if Wv.ndim >= 1 else 1
             W = as_symmetric("control_weight", Wv, m, definite=False)
-            u_d = as_signal("control_reference", control_reference, m)
-            weight = jnp.asarray(W)
+            self.control_weight = W
+            self.n_inputs = m
+            self._control_reference = as_signal("control_reference", control_reference, m)
+        # a diagonal weight is applied elementwise: on the CPU a matrix product inside
+        # the prediction loop is a separate kernel that breaks fusion of the RK4 stages,
+        # and that alone made up much of a cycle's time
+        self._diagonal = (_is_diagonal(Qm), _is_diagonal(Pm))
+        self._install(self._compact(Qm, Pm, W))
+
+    def _compact(self, Q: np.ndarray, P: np.ndarray, W: np.ndarray | None) -> CostWeights:
+        """The weights as the forms use them: diagonals where the weight is diagonal."""
+        q = np.diag(Q) if self._diagonal[0] else Q
+        p = np.diag(P) if self._diagonal[1] else P
+        return CostWeights(jnp.asarray(q), jnp.asarray(p), None if W is None else jnp.asarray(W))
+
+    def _install(self, weights: CostWeights) -> None:
+        """Set the running and terminal functions of ``weights``."""
+        state_part = self._quadratic_form(weights.Q, self._diagonal[0])
+        terminal = self._quadratic_form(weights.P, self._diagonal[1])
+        if weights.W is None:
+            running = state_part
+        else:
+            u_d, weight = self._control_reference, weights.W
 
             def running(x, u, t):
                 du = u - u_d(t)
                 return state_part(x, t) + 0.5 * du @ weight @ du
 
-            self.control_weight = W
-            self.n_inputs = m
-            self._control_reference = u_d
-
         object.__setattr__(self, "running", running)
         object.__setattr__(self, "terminal", terminal)
-        object.__setattr__(self, "_reads_control", control_weight is not None)
+        object.__setattr__(self, "_reads_control", weights.W is not None)
+        object.__setattr__(self, "_weights", weights)
 
-    def _quadratic_form(self, W: np.ndarray):
-        """``(x, t) -> 1/2 e^T W e``.
-
-        A diagonal weight is applied elementwise: on the CPU a matrix product inside
-        the prediction loop is a separate kernel that breaks fusion of the RK4 stages,
-        and that alone made up much of a cycle's time.
-        """
-        if np.array_equal(W, np.diag(np.diag(W))):
-            w = jnp.asarray(np.diag(W))
+    def _quadratic_form(self, w: jax.Array, diagonal: bool):
+        """``(x, t) -> 1/2 e^T W e`` for ``W = diag(w)`` or ``W = w``."""
+        if diagonal:
 
             def form(x, t):
                 e = self.error(x, t)
                 return 0.5 * jnp.sum(w * e * e)
 
         else:
-            Wj = jnp.asarray(W)
 
             def form(x, t):
                 e = self.error(x, t)
-                return 0.5 * e @ Wj @ e
+                return 0.5 * e @ w @ e
 
         return form
+
+    def weights(self) -> CostWeights:
+        """``(Q, P, W)`` as the cost uses them (diagonals where diagonal)."""
+        return self._weights
+
+    def with_weights(self, weights: CostWeights) -> QuadraticTrackingCost:
+        copy = object.__new__(type(self))
+        copy.__dict__.update(self.__dict__)
+        copy._install(weights)
+        return copy
+
+    def replace_weights(self, Q=None, P=None, control_weight=None) -> QuadraticTrackingCost:
+        """A copy with other weights and the same structure (a diagonal stays diagonal,
+        a control weight stays one), so that a controller takes it without compiling.
+
+        Raises
+        ------
+        ValueError
+            For a weight that is not symmetric positive semidefinite, or that would
+            change the structure (a full matrix for a diagonal one, a control weight
+            where there was none): that needs a new cost.
+        """
+        n = self.n_states
+        Qm = self.Q if Q is None else as_symmetric("Q", Q, n, definite=False)
+        Pm = self.P if P is None else as_symmetric("P", P, n, definite=False)
+        for name, new, diagonal in (("Q", Qm, self._diagonal[0]), ("P", Pm, self._diagonal[1])):
+            if diagonal and not _is_diagonal(new):
+                raise ValueError(f"{name} was diagonal: a full {name} needs a new cost")
+        W = self.control_weight
+        if control_weight is not None:
+            if W is None:
+                raise ValueError("the cost has no control weight: give one to a new cost")
+            W = as_symmetric("control_weight", control_weight, self.n_inputs, definite=False)
+        copy = object.__new__(type(self))
+        copy.__dict__.update(self.__dict__)
+        copy.Q, copy.P, copy.control_weight = Qm, Pm, W
+        copy._install(copy._compact(Qm, Pm, W))
+        return copy
 
     def reference(self, t: jax.Array) -> jax.Array:
         """The desired state ``x_d(t)``."""
