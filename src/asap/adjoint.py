@@ -159,3 +159,64 @@ def adjoints(
     _, omega = jax.lax.scan(omega_body, omega_f, jnp.arange(steps), reverse=True)
     omega = jnp.concatenate([omega, omega_f[None]], axis=0)
     return rho, 0.5 * (omega + jnp.swapaxes(omega, 1, 2))
+
+
+def closed_loop_adjoints(
+    system: System,
+    cost: Cost,
+    theta,
+    times: jax.Array,
+    xs: jax.Array,
+    control_law,
+    second_order: bool,
+):
+    """rho (7) and Omega (9) of a prediction whose control is a feedback: step ``k`` holds
+    ``control_law(k, x_k)`` ([`asap.prediction.ControlLaw`][asap.prediction.ControlLaw]).
+
+    The control then depends on the state, so the step's Jacobian is the closed loop's,
+    ``F_k = dx_{k+1}/dx_k = Phi_x + Phi_u du_k/dx``, and likewise its Hessian. They are
+    taken here by differentiating the whole RK4 step with its control law, batched over
+    the steps (the stage-wise assembly of [`adjoints`][asap.adjoint.adjoints] assumes a
+    control fixed over the step): the exact gradient and Hessian of the discrete
+    predicted cost, as there. Returns ``(rho, omega)`` (``omega`` ``None`` for first
+    order).
+    """
+    dt = times[1] - times[0]
+    steps = xs.shape[0] - 1
+    step = step_map(system, cost, theta, dt)
+
+    def closed_step(k, x):
+        return step(x, times[k], control_law(k, x))
+
+    ks = jnp.arange(steps)
+    F = jax.vmap(lambda k, x: jax.jacfwd(lambda xx: closed_step(k, xx)[0])(x))(ks, xs[:-1])
+    dj = jax.vmap(lambda k, x: jax.grad(lambda xx: closed_step(k, xx)[1])(x))(ks, xs[:-1])
+    x_f, t_f = xs[-1], times[-1]
+    rho_f = jax.grad(cost.terminal_cost)(x_f, t_f)
+
+    def rho_body(rho_next, k):
+        rho = dj[k] + transpose_times(F[k], rho_next)
+        return rho, rho
+
+    _, rho = jax.lax.scan(rho_body, rho_f, ks, reverse=True)
+    rho = jnp.concatenate([rho, rho_f[None]], axis=0)
+    if not second_order:
+        return rho, None
+
+    def weighted_hessian(k, x, rho_next):
+        def s(xx):
+            x_next, j = closed_step(k, xx)
+            return j + jnp.sum(rho_next * x_next)
+
+        return jax.hessian(s)(x)
+
+    T = jax.vmap(weighted_hessian)(ks, xs[:-1], rho[1:])
+    omega_f = jax.hessian(cost.terminal_cost)(x_f, t_f)
+
+    def omega_body(omega_next, k):
+        omega = T[k] + congruence(F[k], omega_next)
+        return omega, omega
+
+    _, omega = jax.lax.scan(omega_body, omega_f, ks, reverse=True)
+    omega = jnp.concatenate([omega, omega_f[None]], axis=0)
+    return rho, 0.5 * (omega + jnp.swapaxes(omega, 1, 2))

@@ -41,16 +41,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap._validation import as_positive, as_symmetric, as_vector
-from asap.adjoint import adjoints
+from asap.adjoint import adjoints, closed_loop_adjoints
 from asap.compilation import jit
 from asap.cost import Cost, QuadraticTrackingCost, as_signal
 from asap.insertion import (
     QuadraticModel,
     control_cost_model,
+    feedback_gains,
     first_order_action,
     local_model,
     second_order_action,
     with_control_cost,
+    with_feedback_nominal,
 )
 from asap.prediction import rollout_costs
 from asap.realtime import RealtimeMixin
@@ -78,7 +80,8 @@ class Plan(NamedTuple):
         ``(N + 1,)`` the horizon grid ``t0 .. t0 + T``.
     nominal_controls : jax.Array
         ``(N, m)`` the nominal control ``u1`` of (2) on each prediction step: actions
-        committed earlier, the default control elsewhere.
+        committed earlier, the default control elsewhere (a feedback nominal as it was
+        evaluated along the prediction).
     nominal_states : jax.Array
         ``(N + 1, n)`` the predicted trajectory under ``u1``.
     nominal_cost : jax.Array
@@ -121,6 +124,10 @@ class Plan(NamedTuple):
         action written in).
     applied_control : jax.Array
         the control held over ``[t0, t0 + ts]``.
+    committed : jax.Array
+        ``(N,)`` which steps of ``controls`` hold a committed action; the others hold
+        the nominal control (a feedback nominal is evaluated there along the
+        prediction, and ``controls`` holds a placeholder).
     predicted_cost_change, simulated_cost_change : jax.Array
         of the chosen action (0 if none).
     """
@@ -148,6 +155,7 @@ class Plan(NamedTuple):
     applied_control: jax.Array
     predicted_cost_change: jax.Array
     simulated_cost_change: jax.Array
+    committed: jax.Array
 
 
 class SACWeights(NamedTuple):
@@ -171,6 +179,7 @@ class ControllerState(NamedTuple):
     last_control: jax.Array  # the control applied over the previous sample
     planned: jax.Array  # (N, m) the committed control over the next horizon
     weights: SACWeights  # R and the cost's weights
+    committed: jax.Array  # (N,) which steps of planned hold a committed action
 
 
 class CycleInfo(NamedTuple):
@@ -252,7 +261,12 @@ class SAC(RealtimeMixin):
         ``desired_sensitivity``.
     nominal:
         The default control, where no action is committed: ``"zero"``, ``"last"``
-        (the control applied over the previous sample) or a constant vector.
+        (the control applied over the previous sample), a constant vector, or a feedback
+        ``kappa(x, t) -> u`` (a JAX function, such as an LQR's
+        ``u_r - K (x - x_r)``; see [`asap.lqr`][asap.lqr]), held over each sample from the
+        state at its start and clipped to the bounds. With a feedback the adjoints are the
+        closed loop's and (8) gains its terms
+        ([`with_feedback_nominal`][asap.insertion.with_feedback_nominal]).
 
     Other Parameters
     ----------------
@@ -377,9 +391,27 @@ class SAC(RealtimeMixin):
         self.ts = ts
         self.order = int(order)
         self.R = as_symmetric("R", R, system.n_inputs, definite=True)
-        if isinstance(nominal, str):
+        self.feedback = None
+        if callable(nominal):
+            if steps_per_sample != 1:
+                raise ValueError(
+                    "a feedback nominal is evaluated once per sample, as the plant holds "
+                    "it: use steps_per_sample=1 with it"
+                )
+            probe = jnp.asarray(nominal(jnp.zeros(system.n_states), jnp.asarray(0.0)))
+            if probe.shape != (system.n_inputs,):
+                raise ValueError(
+                    f"a feedback nominal must map (x, t) to ({system.n_inputs},), got shape "
+                    f"{probe.shape}"
+                )
+            self.feedback = nominal
+            self.nominal = "feedback"
+        elif isinstance(nominal, str):
             if nominal not in ("zero", "last"):
-                raise ValueError(f"nominal must be 'zero', 'last' or a vector, got {nominal!r}")
+                raise ValueError(
+                    f"nominal must be 'zero', 'last', a vector or a function (x, t) -> u, "
+                    f"got {nominal!r}"
+                )
             self.nominal: str | np.ndarray = nominal
         else:
             vector = as_vector("nominal", nominal, system.n_inputs)
@@ -419,9 +451,21 @@ class SAC(RealtimeMixin):
         u_def = self.default_nominal()
         planned = jnp.broadcast_to(u_def, (self.settings.horizon_steps, self.system.n_inputs))
         weights = SACWeights(jnp.asarray(self.R), self.cost.weights())
-        return ControllerState(theta=theta, last_control=u_def, planned=planned, weights=weights)
+        if self.feedback is not None:
+            x_guess = jnp.zeros(self.system.n_states)  # the first cycle evaluates it anew
+            u_def = self.saturate_feedback(x_guess, jnp.asarray(0.0))
+        committed = jnp.zeros(self.settings.horizon_steps, dtype=bool)
+        return ControllerState(theta=theta, last_control=u_def, planned=planned, weights=weights,
+                               committed=committed)
 
-    def _plan_impl(self, theta, t0, x0, nominal_controls, weights: SACWeights) -> Plan:
+    def saturate_feedback(self, x, t) -> jax.Array:
+        """The feedback nominal at ``(x, t)``, clipped to the input bounds."""
+        u = jnp.asarray(self.feedback(x, t), dtype=jnp.float64)
+        return jnp.clip(u, jnp.asarray(self.system.lower), jnp.asarray(self.system.upper))
+
+    def _plan_impl(
+        self, theta, t0, x0, nominal_controls, weights: SACWeights, committed=None
+    ) -> Plan:
         s = self.settings
         system = self.system
         cost = self.cost.with_weights(weights.cost)  # the same cost, its weights traced
@@ -431,16 +475,36 @@ class SAC(RealtimeMixin):
         R = weights.R
         lower, upper = jnp.asarray(system.lower), jnp.asarray(system.upper)
         times = t0 + dt * jnp.arange(N + 1)
-        # the nominal control u1 at each grid point (the last point keeps the last step's)
-        u1 = jnp.concatenate([nominal_controls, nominal_controls[-1:]], axis=0)
+        if committed is None:
+            committed = jnp.zeros(N, dtype=bool)
+        feedback = self.feedback is not None
 
-        xs, running, terminal, stages = rollout_costs(
-            system, cost, theta, t0, x0, nominal_controls, dt, with_stages=True
-        )
+        def law_for(controls, held):
+            """The control law of a plan: its committed steps, the feedback elsewhere."""
+            def law(k, x):
+                return jnp.where(held[k], controls[k], self.saturate_feedback(x, times[k]))
+            return law
+
+        if feedback:
+            law = law_for(nominal_controls, committed)
+            xs, running, terminal, stages, used = rollout_costs(
+                system, cost, theta, t0, x0, nominal_controls, dt, with_stages=True,
+                control_law=law,
+            )
+        else:
+            xs, running, terminal, stages = rollout_costs(
+                system, cost, theta, t0, x0, nominal_controls, dt, with_stages=True
+            )
+            used = nominal_controls
+        # the nominal control u1 at each grid point (the last point keeps the last step's)
+        u1 = jnp.concatenate([used, used[-1:]], axis=0)
         J0 = jnp.sum(running) + terminal
         # the nominal cost from step k on: what a needle starting at k can change
         tail0 = jnp.concatenate([jnp.cumsum(running[::-1])[::-1], jnp.zeros(1)]) + terminal
-        rho, omega = adjoints(system, cost, theta, times, xs, nominal_controls, second, stages)
+        if feedback:
+            rho, omega = closed_loop_adjoints(system, cost, theta, times, xs, law, second)
+        else:
+            rho, omega = adjoints(system, cost, theta, times, xs, nominal_controls, second, stages)
         h = jax.vmap(lambda x: system.input_matrix(x, theta))(xs)  # (N+1, n, m)
         h_rho = jnp.einsum("knm,kn->km", h, rho)
         lam_max = s.duration_steps[0] * dt
@@ -472,6 +536,12 @@ class SAC(RealtimeMixin):
             )(times, xs, u1, rho, omega, h)
             if control_cost:
                 model = jax.vmap(with_control_cost)(model, extra, u1)
+            if feedback:
+                gains, rates = feedback_gains(self.saturate_feedback, committed, times, xs)
+                model = jax.vmap(with_feedback_nominal)(
+                    model, gains, rates, h, h_grad,
+                    jax.vmap(lambda x, u: system.f(x, u, theta))(xs, u1), u1,
+                )
             gamma, delta = model.gamma, model.delta
 
             def action(k, lam):
@@ -529,7 +599,7 @@ class SAC(RealtimeMixin):
             u = jnp.clip(u_raw, lower, upper)
             change = needle_cost_change(
                 system, cost, theta, t0, k_tau, xs[k_tau], nominal_controls, n_steps, u, dt,
-                tail0[k_tau],
+                tail0[k_tau], law_for=law_for if feedback else None, committed=committed,
             )
             predicted = lam * cost_change(k_tau, u)
             if second:
@@ -543,9 +613,16 @@ class SAC(RealtimeMixin):
         controls = jnp.where(
             accepted, needle(nominal_controls, k_tau, steps[j], values[j]), nominal_controls
         )
+        k_step = jnp.arange(N)
+        on = (k_step >= k_tau) & (k_step < k_tau + steps[j])
+        held = committed | (accepted & on)
+        if feedback:
+            applied = jnp.where(held[0], controls[0], self.saturate_feedback(x0, t0))
+        else:
+            applied = controls[0]
         return Plan(
             times=times,
-            nominal_controls=nominal_controls,
+            nominal_controls=used,
             nominal_states=xs,
             nominal_cost=J0,
             adjoint=rho,
@@ -564,9 +641,10 @@ class SAC(RealtimeMixin):
             duration=jnp.where(accepted, lams[j], 0.0),
             value=jnp.where(accepted, values[j], u1[k_tau]),
             controls=controls,
-            applied_control=controls[0],
+            applied_control=applied,
             predicted_cost_change=jnp.where(accepted, predicted[j], 0.0),
             simulated_cost_change=jnp.where(accepted, simulated[j], 0.0),
+            committed=held,
         )
 
     def advance(self, state: ControllerState, plan: Plan) -> ControllerState:
@@ -579,11 +657,12 @@ class SAC(RealtimeMixin):
         planned = jnp.concatenate(
             [plan.controls[sps:], jnp.broadcast_to(fill, (sps, self.system.n_inputs))], axis=0
         )
-        return state._replace(last_control=applied, planned=planned)
+        committed = jnp.concatenate([plan.committed[sps:], jnp.zeros(sps, dtype=bool)])
+        return state._replace(last_control=applied, planned=planned, committed=committed)
 
     def cycle(self, state: ControllerState, t, x) -> tuple[ControllerState, jax.Array, CycleInfo]:
         """One pure, jittable controller cycle: ``(state, t, x) -> (state, u, info)``."""
-        plan = self._plan_impl(state.theta, t, x, state.planned, state.weights)
+        plan = self._plan_impl(state.theta, t, x, state.planned, state.weights, state.committed)
         state = self.advance(state, plan)
         u = plan.applied_control
         if self.input_map is not None:
@@ -655,7 +734,9 @@ class SAC(RealtimeMixin):
         else:
             u1 = jnp.asarray(as_vector("nominal", nominal, self.system.n_inputs))
             controls = jnp.broadcast_to(u1, state.planned.shape)
-        return self._plan(theta, t, x, controls, state.weights)
+        # a constant nominal given here holds everywhere (a feedback nominal included)
+        held = state.committed if nominal is None else jnp.ones_like(state.committed)
+        return self._plan(theta, t, x, controls, state.weights, held)
 
     def step(self, t: float, x) -> np.ndarray:
         """The control to hold over ``[t, t + ts]`` from the measured state ``x``.

@@ -180,6 +180,41 @@ def with_control_cost(model: QuadraticModel, extra: ControlCostModel, u1) -> Qua
     return QuadraticModel(gamma, delta, offset)
 
 
+def feedback_gains(feedback, held, times: jax.Array, xs: jax.Array):
+    """``(K, kappa_t)``: the gain ``dkappa/dx`` ``(N + 1, m, n)`` and the rate
+    ``dkappa/dt`` ``(N + 1, m)`` of a feedback nominal ``kappa(x, t)`` along the prediction,
+    zero where an action is committed (``held``, ``(N,)``); the last point, which starts
+    no step, keeps the last step's."""
+
+    def one(k, x):
+        t = times[k]
+        K = jax.jacfwd(feedback, argnums=0)(x, t)
+        rate = jax.jacfwd(feedback, argnums=1)(x, t)
+        return jnp.where(held[k], 0.0, K), jnp.where(held[k], 0.0, rate)
+
+    K, rate = jax.vmap(one)(jnp.arange(held.shape[0]), xs[:-1])
+    return jnp.concatenate([K, K[-1:]], axis=0), jnp.concatenate([rate, rate[-1:]], axis=0)
+
+
+def with_feedback_nominal(
+    model: QuadraticModel, K, kappa_t, h, h_grad, f1, u1
+) -> QuadraticModel:
+    """(8) for a feedback nominal ``u1 = kappa(x, t)`` with gain ``K = dkappa/dx`` and rate
+    ``kappa_t = dkappa/dt``.
+
+    After the needle the nominal flow is the closed loop's, so ``A1`` in (8) is its
+    Jacobian ``A1 + h K`` and ``dl1/dx`` its gradient ``dl1/dx + dl1/du K``; with
+    ``f(u) = f1 + h e`` the bracket gains ``-(h^T rho + g_l)^T (K (f1 + 2 h e) + kappa_t)``
+    (the last from the nominal's own change in time along the needle), a term constant
+    and linear in ``e = u - u1``: ``Delta' = Delta + 2 h^T K^T g_H`` and the offset
+    ``- g_H^T (K f1 + kappa_t) - 2 g_H^T K h u1`` (``g_H = h^T rho + g_l``, the
+    Hamiltonian's gradient in ``u``)."""
+    KtG = transpose_times(K, h_grad)  # K^T g_H, (n,)
+    c1 = -2.0 * transpose_times(h, KtG)  # (m,)
+    c0 = -jnp.sum(KtG * f1) - jnp.sum(h_grad * kappa_t)
+    return QuadraticModel(model.gamma, model.delta - c1, model.offset + c0 - jnp.sum(c1 * u1))
+
+
 def quadratic_model(system: System, cost: Cost, theta, t, x, u1, rho, omega):
     """``(Gamma, Delta)`` of eq. (10): (8) is ``1/2 u^T Gamma u - Delta^T u + const``."""
     model = local_model(system, cost, theta, t, x, u1, rho, omega)

@@ -7,6 +7,8 @@ adjoints ([`asap.adjoint`][asap.adjoint]) are the exact derivatives of this disc
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 
@@ -68,7 +70,15 @@ def rollout(
     return states, jnp.sum(running) + terminal
 
 
-def rollout_costs(system, cost, theta, t0, x0, controls, dt, with_stages: bool = False):
+ControlLaw = Callable[[jax.Array, jax.Array], jax.Array]
+"""``(k, x) -> u``: the control held over prediction step ``k`` from the state ``x`` at its
+start (a feedback nominal control where no action is committed)."""
+
+
+def rollout_costs(
+    system, cost, theta, t0, x0, controls, dt, with_stages: bool = False,
+    control_law: ControlLaw | None = None,
+):
     """[`rollout`][asap.prediction.rollout] with the cost split: ``(states, running (N,),
     terminal)``.
 
@@ -77,35 +87,47 @@ def rollout_costs(system, cost, theta, t0, x0, controls, dt, with_stages: bool =
     [`asap.adjoint.adjoints`][asap.adjoint.adjoints]. The stages of a step run as a loop
     ([`asap.integrators.rk4_stages`][asap.integrators.rk4_stages]), so the prediction compiles one
     copy of the model rather than four.
+
+    With a ``control_law``, step ``k`` holds ``control_law(k, x_k)`` instead of
+    ``controls[k]`` (which then only sets the number of steps), and the controls held
+    are returned last, ``(N, m)``.
     """
     step = step_map(system, cost, theta, dt, with_stages=True, loop_stages=True)
 
     def body(x, k):
-        x_next, dj, stages = step(x, t0 + k * dt, controls[k])
-        return x_next, (x_next, dj, stages)
+        if control_law is None:
+            x_next, dj, stages = step(x, t0 + k * dt, controls[k])
+            return x_next, (x_next, dj, stages)
+        u = control_law(k, x)
+        x_next, dj, stages = step(x, t0 + k * dt, u)
+        return x_next, (x_next, dj, stages, u)
 
     steps = controls.shape[0]
-    x_f, (xs, running, stages) = jax.lax.scan(body, x0, jnp.arange(steps))
+    x_f, outputs = jax.lax.scan(body, x0, jnp.arange(steps))
+    xs, running, stages = outputs[:3]
     states = jnp.concatenate([x0[None], xs], axis=0)
     terminal = cost.terminal_cost(x_f, t0 + steps * dt)
-    if with_stages:
-        return states, running, terminal, stages
-    return states, running, terminal
+    out = (states, running, terminal) + ((stages,) if with_stages else ())
+    return out + (outputs[3],) if control_law is not None else out
 
 
-def tail_cost(system, cost, theta, t0, k0, x_k0, controls, dt) -> jax.Array:
+def tail_cost(
+    system, cost, theta, t0, k0, x_k0, controls, dt, control_law: ControlLaw | None = None
+) -> jax.Array:
     """The cost (3) accrued from step ``k0`` on, starting from ``x_k0`` at ``t0 + k0 dt``.
 
     ``k0`` may be traced: the loop runs only the ``N - k0`` steps that a change of the
     control from step ``k0`` on can affect (a needle at tau leaves the trajectory
     before tau as it was), which is what makes a candidate action cheap to simulate.
+    With a ``control_law``, step ``k`` holds ``control_law(k, x_k)``.
     """
     step = step_map(system, cost, theta, dt)
     steps = controls.shape[0]
 
     def body(k, carry):
         x, j = carry
-        x_next, dj = step(x, t0 + k * dt, controls[k])
+        u = controls[k] if control_law is None else control_law(k, x)
+        x_next, dj = step(x, t0 + k * dt, u)
         return x_next, j + dj
 
     x_f, j = jax.lax.fori_loop(k0, steps, body, (x_k0, jnp.zeros((), x_k0.dtype)))

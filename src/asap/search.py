@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from asap.cost import Cost
-from asap.prediction import tail_cost
+from asap.prediction import ControlLaw, tail_cost
 from asap.system import System
 
 
@@ -92,15 +92,24 @@ def needle_cost_change(
     value: jax.Array,
     dt: float,
     nominal_tail: jax.Array,
+    law_for: Callable[[jax.Array, jax.Array], ControlLaw] | None = None,
+    committed: jax.Array | None = None,
 ) -> jax.Array:
     """The simulated change of the cost (3) that a needle brings.
 
     The needle of ``n_steps`` steps at ``value`` from step ``k_tau`` on is simulated from
     the nominal state ``x_tau`` at ``tau`` (the trajectory before ``tau`` does not
-    change); ``nominal_tail`` is the nominal cost from ``tau`` on.
+    change); ``nominal_tail`` is the nominal cost from ``tau`` on. With a feedback
+    nominal, ``law_for(controls, held)`` gives the control law of a plan whose steps
+    ``held`` are committed (``committed``, and the needle's).
     """
     controls = needle(nominal_controls, k_tau, n_steps, value)
-    return tail_cost(system, cost, theta, t0, k_tau, x_tau, controls, dt) - nominal_tail
+    law = None
+    if law_for is not None:
+        k_step = jnp.arange(nominal_controls.shape[0])
+        on = (k_step >= k_tau) & (k_step < k_tau + n_steps)
+        law = law_for(controls, committed | on)
+    return tail_cost(system, cost, theta, t0, k_tau, x_tau, controls, dt, law) - nominal_tail
 
 
 class DurationSearch(NamedTuple):
