@@ -18,7 +18,8 @@ from asap.actuators import as_rate_limits
 from asap.compilation import compile_lowered
 from asap.controller import Controller
 from asap.cost import Cost
-from asap.simulation.closed_loop import check_run, closed_loop_steps, initial_carry
+from asap.simulation.closed_loop import check_loop, check_run, closed_loop_steps, initial_carry
+from asap.simulation.plant import DiscretePlant
 from asap.simulation.result import Divergence, SimulationResult, build_result
 from asap.system import System
 
@@ -26,7 +27,7 @@ ProgressCallback = Callable[[int], None]
 
 
 def simulate_batch(
-    plant: System,
+    plant: System | DiscretePlant,
     controller: Controller,
     x0s,
     t_final: float,
@@ -55,7 +56,10 @@ def simulate_batch(
     Parameters
     ----------
     plant:
-        The true system (its ``params`` are the true parameters), shared by the runs.
+        The true system (its ``params`` are the true parameters), shared by the runs: a
+        [`System`][asap.system.System] or a
+        [`DiscretePlant`][asap.simulation.plant.DiscretePlant] (whose step function is then
+        batched with ``jax.vmap``).
     controller:
         The controller structure the runs share (any
         [`Controller`][asap.controller.Controller]).
@@ -109,6 +113,7 @@ def simulate_batch(
         cost, substeps, rate limits and compiler options (e.g. one mapping per sweep
         configuration and SAC order).
     """
+    check_loop(plant, controller)
     thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
     x0s = np.atleast_2d(np.asarray(x0s, dtype=np.float64))
     B = thetas.shape[0]

@@ -2,7 +2,9 @@
 
 The plant is integrated with RK4 on ``substeps`` steps per sampling period under a
 zero-order hold of the applied control, together with the running cost, so that the
-reported tracking cost is the integral of eq. (3)'s integrand along the true motion.
+reported tracking cost is the integral of eq. (3)'s integrand along the true motion. A
+[`DiscretePlant`][asap.simulation.plant.DiscretePlant] instead advances by one call of its step
+function per sample ([`plant_step`][asap.simulation.plant.plant_step]).
 
 Actuators can be made slow with ``rate_limits``
 ([`asap.actuators.apply_rate_limits`][asap.actuators.apply_rate_limits]):
@@ -29,14 +31,14 @@ from asap.actuators import apply_rate_limits, as_rate_limits
 from asap.compilation import jit
 from asap.controller import Controller
 from asap.cost import Cost
-from asap.simulation.plant import plant_step
+from asap.simulation.plant import DiscretePlant, plant_step
 from asap.simulation.result import Divergence, SimulationResult, build_result
 from asap.system import System
 
 
 def closed_loop_steps(
     controller: Controller,
-    plant: System,
+    plant: System | DiscretePlant,
     cost: Cost,
     plant_theta,
     substeps: int,
@@ -95,7 +97,7 @@ def initial_carry(controller: Controller, state0, x0):
 
 def closed_loop(
     controller: Controller,
-    plant: System,
+    plant: System | DiscretePlant,
     cost: Cost,
     plant_theta,
     substeps: int,
@@ -115,15 +117,34 @@ def closed_loop(
     return run
 
 
-def check_loop(plant: System, controller: Controller) -> None:
+def looks_like_an_environment(plant) -> bool:
+    """Whether ``plant`` has the interface of a Gymnasium environment."""
+    return all(hasattr(plant, a) for a in ("reset", "step", "action_space", "observation_space"))
+
+
+def check_loop(plant: System | DiscretePlant, controller: Controller) -> None:
     """Refuse a plant and a controller that do not fit together, before any work."""
-    if not isinstance(plant, System):
-        raise TypeError(f"plant must be an asap.System, got {type(plant).__name__}")
+    if not isinstance(plant, System | DiscretePlant):
+        if looks_like_an_environment(plant):
+            raise TypeError(
+                "plant is a Gymnasium environment, which sets its own initial state, time "
+                "and episode length: run it with asap.gym.run_episodes(env, controller, "
+                "obs_to_state=...) (the gym extra: pip install 'asap[gym]')"
+            )
+        raise TypeError(
+            "plant must be an asap.System or an asap.simulation.DiscretePlant, got "
+            f"{type(plant).__name__}"
+        )
     if plant.n_states != controller.system.n_states or plant.n_inputs != controller.system.n_inputs:
         raise ValueError(
             f"plant has {plant.n_states} states and {plant.n_inputs} inputs but the "
             f"controller's model has {controller.system.n_states} and "
             f"{controller.system.n_inputs}"
+        )
+    if isinstance(plant, DiscretePlant) and abs(plant.ts - controller.ts) > 1e-9 * plant.ts:
+        raise ValueError(
+            f"the discrete plant's ts ({plant.ts:g} s) must equal the controller's ts "
+            f"({controller.ts:g} s): the plant advances one step per controller cycle"
         )
 
 
@@ -144,7 +165,7 @@ def machine_memory() -> int | None:
 
 
 def check_run(
-    plant: System, controller: Controller, cost: Cost, x0, t_final: float,
+    plant: System | DiscretePlant, controller: Controller, cost: Cost, x0, t_final: float,
     runs: int = 1, divergence: Divergence | None = None,
 ) -> int:
     """Refuse, before any work, a run that cannot give a result: a cost or reference
@@ -183,7 +204,7 @@ def check_run(
 
 
 def simulate(
-    plant: System,
+    plant: System | DiscretePlant,
     controller: Controller,
     x0,
     t_final: float,
@@ -203,7 +224,13 @@ def simulate(
     Parameters
     ----------
     plant:
-        The true system (its ``params`` are the true parameters).
+        The true system (its ``params`` are the true parameters): a
+        [`System`][asap.system.System], integrated with RK4, or a
+        [`DiscretePlant`][asap.simulation.plant.DiscretePlant], a step function of its own
+        sampling period (which must be the controller's). A Gymnasium environment is run
+        by [`asap.gym.run_episodes`][asap.gym.loop.run_episodes] instead, which returns
+        the same results: an environment sets its own initial state, time and episode
+        length, which ``x0`` and ``t_final`` would contradict.
     controller:
         A [`SAC`][asap.controller.SAC], an [`AdaptiveSAC`][asap.adaptive.AdaptiveSAC], or any
         [`Controller`][asap.controller.Controller].
@@ -232,7 +259,8 @@ def simulate(
     ts:
         Sampling period; defaults to (and must equal) ``controller.ts``.
     substeps:
-        RK4 steps per sample for the plant.
+        RK4 steps per sample for the plant (for a discrete plant, for the running cost
+        along the chord between samples).
     cost:
         Cost whose running part is integrated along the run (default the controller's).
     engine:
