@@ -13,6 +13,12 @@
   as pure functions of a pytree state (jittable, usable inside ``jax.lax.scan``).
 """
 
+from asap.estimation._discrete import (
+    DiscreteEstimator,
+    DiscreteParameterisation,
+    OneStepRegression,
+    PreviousSample,
+)
 from asap.estimation._filters import FilterState, RegressionFilter, lowpass_coefficients
 from asap.estimation._implicit import (
     ImplicitEstimator,
@@ -30,6 +36,8 @@ from asap.estimation._rls import ContinuousRLS, DiscreteRLS, RLSState, default_n
 
 __all__ = [
     "ContinuousRLS",
+    "DiscreteEstimator",
+    "DiscreteParameterisation",
     "DiscreteRLS",
     "EstimatorGroup",
     "FilterState",
@@ -41,6 +49,8 @@ __all__ = [
     "NotLinearInParametersError",
     "OnlineEstimator",
     "OnlineState",
+    "OneStepRegression",
+    "PreviousSample",
     "RLSState",
     "RegressionFilter",
     "default_normaliser",
