@@ -85,6 +85,7 @@ nav:
       - Simulation and results: guide/simulation.md
       - Sweeps: guide/sweeps.md
       - Real time: guide/realtime.md
+      - Gymnasium: guide/gymnasium.md
   - Theory:
       - The SAC cycle: theory/sac-cycle.md
       - Estimation: theory/estimation.md

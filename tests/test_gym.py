@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 
 import asap
 import asap.gym
+from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.gym import CartPendulumEnv, GliderEnv, ModelEnv, RoboticFishEnv, run_episodes
 from asap.models import cart_pendulum
 from asap.studies.cart_pendulum import START, TS, swing_up_cost
@@ -108,8 +109,6 @@ def test_the_loop_returns_one_result_per_episode(pendulum_v1):
 
 
 def test_the_loop_drives_the_adaptive_controller(pendulum_v1):
-    from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
-
     env, model, _, sac = pendulum_v1
     estimator = OnlineEstimator(LinearParameterisation(model), DiscreteRLS(2, p0=1e4), ts=0.05,
                                 hold="zoh", pole=0.1)

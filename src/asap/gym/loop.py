@@ -281,10 +281,7 @@ def run_episodes(
         record = run_episode(env, cycle, state, x, ts, state_of, action_map, max_steps)
         xs, us, infos, rewards, cycle_times, env_times, terminated, truncated, stopped = record
         K = len(us)
-        times = np.arange(K) * ts
-        states_before = np.concatenate([x[None], xs[:-1]], axis=0)
-        increments = np.asarray(costs(jnp.asarray(times), jnp.asarray(states_before),
-                                      jnp.asarray(xs), jnp.asarray(us)))
+        increments = episode_costs(costs, ts, x, xs, us)
         episode_return = float(np.sum(rewards))
         entries = {
             "episode": episode,
@@ -306,6 +303,21 @@ def run_episodes(
         if bar is not None:
             bar.set_postfix(last_return=f"{episode_return:.4g}")
     return results
+
+
+def episode_costs(costs: Callable, ts: float, x0: np.ndarray, xs: np.ndarray,
+                  us: np.ndarray) -> np.ndarray:
+    """The running cost of each step of an episode, ``(K,)``, by ``costs(times, states
+    before, states after, controls)``, on arrays padded to a power of two so that
+    episodes of many lengths share few compiled programs."""
+    K = us.shape[0]
+    padded = 1 << (K - 1).bit_length()
+
+    def pad(a):
+        return jnp.asarray(np.concatenate([a, np.repeat(a[-1:], padded - K, axis=0)]))
+
+    before = np.concatenate([x0[None], xs[:-1]], axis=0)
+    return np.asarray(costs(pad(np.arange(K) * ts), pad(before), pad(xs), pad(us)))[:K]
 
 
 def run_episode(
