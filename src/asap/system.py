@@ -169,16 +169,12 @@ class System:
 
     # ------------------------------------------------------------------ checks
     def default_sample_states(self, count: int = 8, seed: int = 0) -> np.ndarray:
-        if self.sample_states is not None:
-            return self.sample_states
-        rng = np.random.default_rng(seed)
-        return rng.standard_normal((count, self.n_states)) * self.state_scale
+        """``sample_states``, or ``count`` states drawn from ``N(0, state_scale^2)``."""
+        return draw_states(self.sample_states, self.state_scale, count, seed)
 
     def sample_inputs(self, count: int, seed: int = 1) -> np.ndarray:
-        rng = np.random.default_rng(seed)
-        lo = np.where(np.isfinite(self.lower), self.lower, -1.0)
-        hi = np.where(np.isfinite(self.upper), self.upper, 1.0)
-        return lo + (hi - lo) * rng.random((count, self.n_inputs))
+        """``count`` inputs drawn uniformly in the input box (``[-1, 1]`` where unbounded)."""
+        return draw_inputs(self.lower, self.upper, count, seed)
 
     def _check(self) -> None:
         states = self.default_sample_states()
@@ -210,6 +206,23 @@ class System:
             )
         check_reads_only_its_params(self, states, inputs, xdot)
         check_control_affine(self, states, inputs)
+
+
+def draw_states(given, scale: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """The states a model's checks run at: ``given`` if any, else ``count`` draws from
+    ``N(0, scale^2)`` with a fixed ``seed``."""
+    if given is not None:
+        return given
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal((count, np.size(scale))) * scale
+
+
+def draw_inputs(lower: np.ndarray, upper: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """``count`` inputs drawn uniformly in the box (``[-1, 1]`` where it is unbounded)."""
+    rng = np.random.default_rng(seed)
+    lo = np.where(np.isfinite(lower), lower, -1.0)
+    hi = np.where(np.isfinite(upper), upper, 1.0)
+    return lo + (hi - lo) * rng.random((count, np.size(lower)))
 
 
 def check_reads_only_its_params(system: System, states, inputs, xdot) -> None:

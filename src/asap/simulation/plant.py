@@ -20,7 +20,7 @@ import numpy as np
 from asap._validation import as_bounds, as_names, as_positive, as_vector
 from asap.cost import Cost
 from asap.prediction import step_map
-from asap.system import System
+from asap.system import System, draw_inputs, draw_states
 
 Step = Callable[..., jax.Array]
 
@@ -174,17 +174,11 @@ class DiscretePlant:
 
     def default_sample_states(self, count: int = 8, seed: int = 0) -> np.ndarray:
         """``sample_states``, or ``count`` states drawn from ``N(0, state_scale^2)``."""
-        if self.sample_states is not None:
-            return self.sample_states
-        rng = np.random.default_rng(seed)
-        return rng.standard_normal((count, self.n_states)) * self.state_scale
+        return draw_states(self.sample_states, self.state_scale, count, seed)
 
     def sample_inputs(self, count: int, seed: int = 1) -> np.ndarray:
         """``count`` inputs drawn uniformly in the input box (``[-1, 1]`` where unbounded)."""
-        rng = np.random.default_rng(seed)
-        lo = np.where(np.isfinite(self.lower), self.lower, -1.0)
-        hi = np.where(np.isfinite(self.upper), self.upper, 1.0)
-        return lo + (hi - lo) * rng.random((count, self.n_inputs))
+        return draw_inputs(self.lower, self.upper, count, seed)
 
     def _check_output(self) -> None:
         """The shape and type of ``step``'s output, from its trace alone (no compile)."""
