@@ -83,6 +83,7 @@ nav:
       - Online estimation: guide/estimation.md
       - The adaptive loop: guide/adaptive.md
       - Simulation and results: guide/simulation.md
+      - Actuators in the model: guide/actuators.md
       - Sweeps: guide/sweeps.md
       - Real time: guide/realtime.md
       - Gymnasium: guide/gymnasium.md
@@ -101,6 +102,7 @@ nav:
       - The studies: design/studies.md
       - Sweeps: design/sweeps.md
       - The NMPC baseline: design/nmpc.md
+      - Actuators in the model: design/actuators.md
   - Development: develop.md
   - API reference:
       - Core: api/core.md

@@ -124,9 +124,10 @@ def zetas_of(rows) -> list[float]:
     return seen
 
 
-def study_table(name: str) -> str:
+def study_table(name: str, command: str | None = None) -> str:
     """RMSE of the position over the whole run, per initial error (the studies' table)."""
     rows = study_rows(name)
+    command = command or f"asap reproduce {name}"
     oracle = find(rows, "oracle")["rmse_position_m"]
     body = []
     for zeta in zetas_of(rows):
@@ -155,7 +156,7 @@ def study_table(name: str) -> str:
         table(head, body),
         "",
         provenance(timing["machine_at_start"],
-                   f"`asap reproduce {name}`, {timing['wall_s']:.0f} s wall time"),
+                   f"`{command}`, {timing['wall_s']:.0f} s wall time"),
     ])
 
 
@@ -329,11 +330,48 @@ def headline() -> str:
     return "\n".join(parts)
 
 
+def nmpc_baseline() -> str:
+    """The NMPC, the paper's SAC and the best SAC in the four scenarios, at 60 and 400 s."""
+    body, machines = [], []
+    for name in ("nmpc-60s.json", "nmpc-400s.json"):
+        path = RESULTS / name
+        if not path.is_file():
+            continue
+        data = load(name)
+        machines.append((data["machine"], data["command"]))
+        for r in data["baseline"]["scenarios"]:
+            n, s, b, lng = r["nmpc"], r["sac"], r["best_sac"], r.get("nmpc_equal_horizon")
+            body.append([
+                r["scenario"], f"{r['duration_s']:g} s",
+                f"{num(n['rmse_m'])} / {num(s['rmse_m'])} / {num(b['rmse_m'])}",
+                num(r["best_rmse_ratio_over_nmpc"], 2),
+                f"{n['m0_reversals_per_100s']:.0f} / {s['m0_reversals_per_100s']:.0f} / "
+                f"{b['m0_reversals_per_100s']:.0f}",
+                f"{b['configuration']}, T = {b['horizon_s']:g} s",
+                f"{n['step_ms_median']:.1f} (p95 {n['step_ms_p95']:.0f}) / "
+                f"{b['step_ms_median']:.2f} (p95 {b['step_ms_p95']:.2f})",
+                f"{r['best_speedup']:.0f} ×",
+                "" if lng is None else
+                f"{num(lng['rmse_m'])}, {lng['step_ms_median']:.0f} ms",
+            ])
+    if not body:
+        raise FileNotFoundError("no NMPC baseline results (nmpc-60s.json, nmpc-400s.json)")
+    head = ["scenario", "run", "RMSE m: NMPC / paper SAC / best SAC", "best / NMPC",
+            "m0 reversals per 100 s: NMPC / paper / best", "best SAC", "step ms: NMPC / best",
+            "speed-up", "NMPC at the best SAC's horizon: RMSE, step"]
+    lines = [table(head, body), ""]
+    lines += [provenance(m, f"`{c}`") for m, c in machines]
+    return "\n".join(lines)
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
     "headline": headline,
     "cart-pendulum": cart_pendulum_table,
     "glider-study": lambda: study_table("glider"),
     "fish-study": lambda: study_table("fish"),
+    "glider-slow-study": lambda: study_table(
+        "glider-rate-limited", "asap reproduce glider --rate-limits 0.005 0.02"),
+    "nmpc-baseline": nmpc_baseline,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,

@@ -34,6 +34,18 @@ def glider_case():
     return system, cost, x0, controls
 
 
+def actuated_case():
+    # the glider behind a rate-limited mass shifter and a lagging pump: the actuators'
+    # positions are states, read by the glider's rows
+    from asap.actuators import with_actuators
+
+    base, cost, x0, controls = glider_case()
+    system = with_actuators(base, rate_limits={"rp1": 0.005}, time_constants={"m0": 2.0})
+    rng = np.random.default_rng(8)
+    rates = rng.uniform(-1.0, 1.0, (HORIZON_STEPS, 2)) * np.array([0.005, 0.1])
+    return system, system.lift_cost(cost), np.concatenate([x0, [0.01, 0.03]]), rates
+
+
 def coupled_case(system, cost):
     rng = np.random.default_rng(4)
     return system, cost, np.array([0.4, -0.3, 0.6]), rng.uniform(-2, 2, (HORIZON_STEPS, 2))
@@ -59,10 +71,12 @@ def integrator_case():
     return system, cost, np.array([0.3, -0.2]), rng.uniform(-1, 1, (HORIZON_STEPS, 2))
 
 
-@pytest.fixture(params=["coupled", "glider", "cart_pendulum", "integrator"])
+@pytest.fixture(params=["coupled", "glider", "cart_pendulum", "integrator", "actuated"])
 def case(request, coupled_system, coupled_cost):
     if request.param == "glider":
         return glider_case()
+    if request.param == "actuated":
+        return actuated_case()
     if request.param == "cart_pendulum":
         return unread_case()
     if request.param == "integrator":

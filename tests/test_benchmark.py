@@ -119,6 +119,26 @@ def test_baseline_side_by_side():
     json.dumps(json_ready(b), allow_nan=False)
 
 
+def test_baseline_flies_the_actuator_aware_sac_on_slow_actuators():
+    pytest.importorskip("casadi")
+    b = bench.run_baseline(duration=1.0, scenarios=("rate-limited",), order=1,
+                           equal_horizon=False)
+    (row,) = b["scenarios"]
+    assert row["sac"]["configuration"] == "paper" and row["sac"]["horizon_s"] == 3.0
+    assert row["best_sac"]["configuration"] == "actuator-aware"
+    assert row["best_sac"]["horizon_s"] == 10.0
+    assert row["nmpc_equal_horizon"] is None
+    assert math.isclose(row["best_speedup"],
+                        row["nmpc"]["step_ms_median"] / row["best_sac"]["step_ms_median"])
+    assert math.isclose(row["best_rmse_ratio_over_nmpc"],
+                        row["best_sac"]["rmse_m"] / row["nmpc"]["rmse_m"])
+    targets = {t["name"]: t for t in bench.evaluate_targets([], None, b)}
+    ratio = targets["best_sac_rmse_ratio_over_nmpc"]
+    assert ratio["measured"] == row["best_rmse_ratio_over_nmpc"]
+    assert ratio["met"] == (ratio["measured"] <= 1.2)
+    assert targets["best_sac_adaptive_median_ms"]["measured"] is None  # no adaptive scenario
+
+
 # ---------------------------------------------------------------------- cheap pieces
 def test_paired_overhead_replays_the_recorded_run():
     import asap

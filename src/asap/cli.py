@@ -27,6 +27,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         "seeds": args.seeds,
         "orders": None if args.orders is None else tuple(args.orders),
         "rate_limits": args.rate_limits,
+        "configuration": args.configuration,
     }
     refused = [name for name, value in given.items() if value is not None
                and name not in study.options]
@@ -124,6 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--rate-limits", type=float, nargs="+", default=None, metavar="RATE",
         help="glider: largest input rates (rp1 m/s, m0 kg/s) of slow actuators",
+    )
+    rep.add_argument(
+        "--configuration", default=None, choices=["paper", "actuator-aware"],
+        help="glider: SAC's configuration (default: the paper's with instant actuators, "
+        "actuator-aware with --rate-limits)",
     )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)

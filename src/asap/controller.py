@@ -473,11 +473,13 @@ class SAC(RealtimeMixin):
         N = s.horizon_steps
         dt = s.dt
         R = weights.R
-        lower, upper = jnp.asarray(system.lower), jnp.asarray(system.upper)
         times = t0 + dt * jnp.arange(N + 1)
         if committed is None:
             committed = jnp.zeros(N, dtype=bool)
         feedback = self.feedback is not None
+        # a model with actuator states admits only the rates that keep their positions
+        # in bounds from x0 (unchanged for a model without: its plan is already boxed)
+        nominal_controls = system.project_controls(x0, nominal_controls, dt, s.samples_per_step)
 
         def law_for(controls, held):
             """The control law of a plan: its committed steps, the feedback elsewhere."""
@@ -571,7 +573,7 @@ class SAC(RealtimeMixin):
                 )(h_grad, u1, pull)
             regularised = jnp.zeros(N + 1, dtype=bool)
 
-        saturated = jnp.clip(schedule, lower, upper)
+        saturated = jax.vmap(lambda x, u: system.saturate_at(x, u, lam_max))(xs, schedule)
         # (6) is rho^T h (u - u1) for a control-affine model (plus the control cost's
         # change), and (8) the exact quadratic above: neither needs another pass through
         # the dynamics
@@ -596,7 +598,7 @@ class SAC(RealtimeMixin):
 
         def candidate(n_steps, lam):
             u_raw, _ = action(k_tau, lam)
-            u = jnp.clip(u_raw, lower, upper)
+            u = system.saturate_at(xs[k_tau], u_raw, lam)
             change = needle_cost_change(
                 system, cost, theta, t0, k_tau, xs[k_tau], nominal_controls, n_steps, u, dt,
                 tail0[k_tau], law_for=law_for if feedback else None, committed=committed,
@@ -613,6 +615,8 @@ class SAC(RealtimeMixin):
         controls = jnp.where(
             accepted, needle(nominal_controls, k_tau, steps[j], values[j]), nominal_controls
         )
+        # the action moves the actuators' later positions: what follows it is cut anew
+        controls = system.project_controls(x0, controls, dt, s.samples_per_step)
         k_step = jnp.arange(N)
         on = (k_step >= k_tau) & (k_step < k_tau + steps[j])
         held = committed | (accepted & on)

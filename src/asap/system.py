@@ -158,7 +158,7 @@ class System:
     def with_params(self, params) -> System:
         """The same model with other parameter values (e.g. the true plant)."""
         theta = as_vector("params", params, self.n_params)
-        new = object.__new__(System)
+        new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
         object.__setattr__(new, "params", theta)
         return new
@@ -166,6 +166,21 @@ class System:
     def saturate(self, u: jax.Array) -> jax.Array:
         """Clip ``u`` to the input bounds."""
         return jnp.clip(u, jnp.asarray(self.lower), jnp.asarray(self.upper))
+
+    def saturate_at(self, x: jax.Array, u: jax.Array, hold) -> jax.Array:
+        """``u`` cut to what the model admits when held for ``hold`` seconds from ``x``:
+        the input box here; a model with actuator states
+        ([`asap.actuators.ActuatedSystem`][asap.actuators.ActuatedSystem]) also keeps
+        their positions in bounds."""
+        return self.saturate(u)
+
+    def project_controls(
+        self, x0: jax.Array, controls: jax.Array, dt: float, samples_per_step: int = 1
+    ) -> jax.Array:
+        """A plan of held inputs ``(N, m)`` from ``x0`` made admissible: unchanged here
+        (SAC saturates each action as it writes it); see
+        [`asap.actuators.ActuatedSystem.project_controls`][asap.actuators.ActuatedSystem.project_controls]."""
+        return controls
 
     # ------------------------------------------------------------------ checks
     def default_sample_states(self, count: int = 8, seed: int = 0) -> np.ndarray:

@@ -51,6 +51,7 @@ from asap.cost import Cost, QuadraticTrackingCost
 from asap.estimation import OnlineEstimator
 from asap.models.glider import SPEED_EPSILON, glider_dynamics
 from asap.simulation import SimulationResult, build_result, plant_step
+from asap.simulation.closed_loop import slow_actuators
 from asap.system import System
 
 CasadiDynamics = Callable[[Any, Any, Any], Any]
@@ -610,8 +611,9 @@ def run_nmpc(
         estimate is the NMPC's ``theta``.
     rate_limits:
         A slow actuator on the plant side, as in
-        [`asap.simulate`][asap.simulation.closed_loop.simulate] (the plant's
-        control moves toward the command by at most ``rate * ts`` per sample). To make
+        [`asap.simulate`][asap.simulation.closed_loop.simulate] (each actuator ramps
+        toward the command at up to its rate, arriving within the sample if it can; the
+        recorded control is its mean over the sample). To make
         the NMPC respect the rates, give them to [`NMPC`][asap.baselines.nmpc.NMPC] too.
     substeps:
         RK4 steps per sample for the plant.
@@ -689,7 +691,11 @@ def run_nmpc(
     # compile outside the timed loop
     jax.block_until_ready(step(0.0, jnp.asarray(x0), jnp.asarray(actuator)))
     nmpc.reset()
-    limit = None if rates is None else rates * ts
+    # slow actuators ramp toward the command, as for every controller of asap.simulate
+    follow = None if rates is None else jax.jit(
+        slow_actuators(plant, cost, plant_theta, rates, ts, substeps)
+    )
+    applied = actuator  # the input over the last sample (its mean, for a ramp)
 
     iterator = range(K)
     if progress:
@@ -712,19 +718,25 @@ def run_nmpc(
         start = time.perf_counter()
         eps = nan_rows
         if estimator is not None:
-            est_state, theta_j, eps_j = update(est_state, jnp.asarray(x), jnp.asarray(actuator))
+            est_state, theta_j, eps_j = update(est_state, jnp.asarray(x), jnp.asarray(applied))
             theta, eps = np.asarray(theta_j), np.asarray(eps_j)
         solution = nmpc.solve(t, x, theta, u_prev=actuator)
         cycle_times.append(time.perf_counter() - start)
         command = solution.control
-        u = command if limit is None else actuator + np.clip(command - actuator, -limit, limit)
-        x_next, dcost = step(t, jnp.asarray(x), jnp.asarray(u))
+        if follow is None:
+            u = reached = command
+            x_next, dcost = step(t, jnp.asarray(x), jnp.asarray(u))
+        else:
+            x_next, dcost, u, reached = follow(
+                t, jnp.asarray(x), jnp.asarray(actuator), jnp.asarray(command)
+            )
+            u, reached = np.asarray(u), np.asarray(reached)
         x_next, dcost = np.asarray(x_next), float(dcost)
         if not (np.all(np.isfinite(x_next)) and np.all(np.isfinite(u))):
             bad = True
             x_next, u, command, dcost = x, np.zeros_like(u), np.zeros_like(u), 0.0
         else:
-            actuator = u
+            actuator, applied = reached, u
         xs.append(x_next)
         us.append(u)
         commands.append(command)

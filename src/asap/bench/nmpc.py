@@ -9,18 +9,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from asap.adaptive import AdaptiveSAC
 from asap.baselines import NMPC, run_nmpc
 from asap.bench.targets import TARGETS
+from asap.controller import SAC
 from asap.provenance import load_average
 from asap.simulation import SimulationResult, simulate
-from asap.studies.controllers import default_estimator, make_sac
+from asap.studies.controllers import default_estimator, make_sac, study_estimator
 from asap.studies.glider import EXAMPLE_RATE_LIMITS, glider_config, glider_spec
-from asap.studies.metrics import input_switching, position_error
+from asap.studies.metrics import input_switching, physical_inputs, position_error
+from asap.studies.settings import StudyConfig
 from asap.studies.spec import StudySpec
 
 BASELINE_DURATION = 60.0
@@ -28,11 +30,15 @@ BASELINE_DURATION = 60.0
 down to 3 m (at 50 s) and the start of the climb; the NMPC takes tens of ms per step."""
 BASELINE_ZETA = 0.5
 """Initial relative error of every lumped parameter in the adaptive scenario (+50 %)."""
-BASELINE_SCENARIOS = ("true-params", "rate-limited", "adaptive")
-"""``true-params``: both with theta*, instant actuators. ``rate-limited``: the glider
-study's slow actuators on the plant for both (5 mm/s, 20 g/s), which the NMPC also has
-as constraints (SAC's prediction cannot hold them). ``adaptive``: both certainty-
-equivalent from ``(1 + zeta) theta*`` with the study's RLS (same estimator)."""
+BASELINE_SCENARIOS = ("true-params", "rate-limited", "adaptive", "adaptive-rate-limited")
+"""``true-params``: every controller with theta*, instant actuators. ``rate-limited``: the
+glider study's slow actuators on the plant (5 mm/s, 20 g/s), which the NMPC has as
+constraints and the actuator-aware SAC in its model (the paper's SAC cannot hold them).
+``adaptive``: certainty-equivalent from ``(1 + zeta) theta*`` with the study's RLS (same
+estimator for all). ``adaptive-rate-limited``: both at once."""
+BEST_SAC = {"instant": "paper", "rate-limited": "actuator-aware"}
+"""The best SAC configuration by actuators: the paper's with instant ones, the
+actuator-aware one (the actuators in the model, T = 10 s) with slow ones."""
 
 
 def _controller_summary(result: SimulationResult, spec: StudySpec, ts: float) -> dict[str, Any]:
@@ -50,7 +56,8 @@ def _controller_summary(result: SimulationResult, spec: StudySpec, ts: float) ->
     """
     ms = np.asarray(result.cycle_time) * 1e3
     plant = spec.plant
-    switching = input_switching(result.control, ts, plant.lower, plant.upper, plant.input_names)
+    switching = input_switching(physical_inputs(result, plant.input_names), ts, plant.lower,
+                                plant.upper, plant.input_names)
     out = {
         "step_ms_median": float(np.median(ms)),
         "step_ms_p95": float(np.percentile(ms, 95)),
@@ -64,12 +71,59 @@ def _controller_summary(result: SimulationResult, spec: StudySpec, ts: float) ->
     return out
 
 
+class Scenario(NamedTuple):
+    """One scenario of the baseline: the system, the start and the actuators."""
+
+    spec: StudySpec
+    config: StudyConfig
+    x0: np.ndarray
+    t_final: float
+    theta0: np.ndarray
+    rates: tuple[float, ...] | None
+    adaptive: bool
+
+
+def fly_nmpc(scenario: Scenario, horizon: float) -> dict[str, Any]:
+    """The NMPC of ``horizon`` (s) through a scenario, in figures."""
+    spec, config = scenario.spec, scenario.config
+    nmpc = NMPC(spec.plant, spec.cost, horizon, config.controller.ts,
+                rate_limits=scenario.rates)
+    res = run_nmpc(
+        spec.plant, nmpc, scenario.x0, scenario.t_final, theta0=scenario.theta0,
+        rate_limits=scenario.rates,
+        estimator=default_estimator(spec.plant, config) if scenario.adaptive else None,
+        substeps=config.plant.substeps,
+    )
+    out = _controller_summary(res, spec, config.controller.ts)
+    out["horizon_s"] = float(horizon)
+    out["solve_success_fraction"] = float(np.mean(res.info["success"]))
+    out["iterations_median"] = float(np.median(res.info["iterations"]))
+    return out
+
+
+def fly_sac(scenario: Scenario, config: StudyConfig, sac: SAC) -> dict[str, Any]:
+    """SAC of ``config`` (adaptive with the study's estimator in an adaptive scenario)
+    through a scenario, in figures."""
+    spec = scenario.spec
+    controller = (AdaptiveSAC(sac, study_estimator(spec, config)) if scenario.adaptive
+                  else sac)
+    res = simulate(
+        spec.plant, controller, scenario.x0, scenario.t_final,
+        substeps=config.plant.substeps, theta=scenario.theta0, rate_limits=scenario.rates,
+    )
+    out = _controller_summary(res, spec, config.controller.ts)
+    out["horizon_s"] = float(sac.horizon)
+    out["configuration"] = config.controller.configuration
+    return out
+
+
 def run_baseline(
     duration: float = BASELINE_DURATION,
     scenarios: Sequence[str] = BASELINE_SCENARIOS,
     *,
     zeta: float = BASELINE_ZETA,
     order: int = 2,
+    equal_horizon: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """NMPC (CasADi/IPOPT) and second-order SAC side by side on the glider.
@@ -94,15 +148,24 @@ def run_baseline(
         Initial relative parameter error of the adaptive scenario.
     order:
         SAC's order (2, the paper's controller; 1 only to test this quickly).
+    equal_horizon:
+        Also run the NMPC at the best SAC's horizon where it differs from the paper's
+        (``nmpc_equal_horizon``: like with like at the horizon single-action control
+        makes cheap).
     progress:
         Called with a line per scenario.
 
     Returns
     -------
     dict
-        The scenarios, and at the top level those of ``true-params`` (or the first
-        run): ``nmpc_step_ms_median``, ``sac_step_ms_median``, ``nmpc_rmse_m``,
-        ``sac_rmse_m``, their p95s, ``speedup`` and ``goal_met``.
+        ``scenarios``: per scenario the figures of ``nmpc`` (the paper's horizon),
+        ``sac`` (the paper's configuration), ``best_sac`` (the configuration of
+        ``asap.bench.nmpc.BEST_SAC`` for its actuators) and, with
+        ``equal_horizon``, ``nmpc_equal_horizon``; each with RMSE, reversals and time at
+        bounds of each input, and step time median, p95 and max. At the top level those
+        of ``true-params`` (or the first run): ``nmpc_step_ms_median``,
+        ``sac_step_ms_median``, ``nmpc_rmse_m``, ``sac_rmse_m``, their p95s, ``speedup``
+        and ``goal_met``; and ``best_goal_met_all_scenarios``.
     """
     unknown = set(scenarios) - set(BASELINE_SCENARIOS)
     if unknown or not scenarios:
@@ -125,43 +188,67 @@ def run_baseline(
     for name in scenarios:
         if progress is not None:
             progress(f"baseline: {name}, {duration:g} s")
-        rates = EXAMPLE_RATE_LIMITS if name == "rate-limited" else None
-        adaptive = name == "adaptive"
+        slow = name in ("rate-limited", "adaptive-rate-limited")
+        rates = EXAMPLE_RATE_LIMITS if slow else None
+        adaptive = name.startswith("adaptive")
         theta0 = (1.0 + zeta) * theta_star if adaptive else theta_star
+        best_name = BEST_SAC["rate-limited" if slow else "instant"]
+        best_config = glider_config(duration=float(duration), rate_limits=rates,
+                                    configuration=best_name)
         load_before = load_average()
-        nmpc = NMPC(plant, spec.cost, c.horizon, c.ts, rate_limits=rates)
-        n_res = run_nmpc(
-            plant, nmpc, x0, t_final, theta0=theta0, rate_limits=rates,
-            estimator=default_estimator(plant, config) if adaptive else None,
-            substeps=substeps,
-        )
-        controller = AdaptiveSAC(sac, default_estimator(plant, config)) if adaptive else sac
-        s_res = simulate(
-            plant, controller, x0, t_final, substeps=substeps, theta=theta0, rate_limits=rates,
-        )
-        n_sum = _controller_summary(n_res, spec, c.ts)
-        n_sum["solve_success_fraction"] = float(np.mean(n_res.info["success"]))
-        n_sum["iterations_median"] = float(np.median(n_res.info["iterations"]))
-        s_sum = _controller_summary(s_res, spec, c.ts)
+
+        scenario = Scenario(spec, config, x0, t_final, theta0, rates, adaptive)
+        n_sum = fly_nmpc(scenario, c.horizon)
+        s_sum = fly_sac(scenario, config, sac)
+        if best_name == "paper":
+            b_sum = dict(s_sum)
+        else:
+            b_sum = fly_sac(scenario, best_config, make_sac(spec, best_config, order))
+        long_sum = None
+        best_horizon = best_config.controller.horizon
+        if equal_horizon and not math.isclose(best_horizon, c.horizon):
+            long_sum = fly_nmpc(scenario, best_horizon)
         speedup = n_sum["step_ms_median"] / s_sum["step_ms_median"]
         ratio = s_sum["rmse_m"] / n_sum["rmse_m"] if n_sum["rmse_m"] > 0 else math.inf
-        rows.append({
+        b_speedup = n_sum["step_ms_median"] / b_sum["step_ms_median"]
+        b_ratio = b_sum["rmse_m"] / n_sum["rmse_m"] if n_sum["rmse_m"] > 0 else math.inf
+        row = {
             "scenario": name,
             "duration_s": float(t_final),
-            "steps": int(n_res.control.shape[0]),
+            "steps": int(round(t_final / c.ts)),
             "rate_limits": None if rates is None else dict(zip(plant.input_names,
                                                                 map(float, rates), strict=True)),
             "nmpc_rate_constraints": rates is not None,
             "initial_parameter_error": float(zeta) if adaptive else 0.0,
             "nmpc": n_sum,
             "sac": s_sum,
+            "best_sac": b_sum,
+            "nmpc_equal_horizon": long_sum,
             "speedup": float(speedup),
             "rmse_ratio_sac_over_nmpc": float(ratio) if math.isfinite(ratio) else None,
+            "best_speedup": float(b_speedup),
+            "best_rmse_ratio_over_nmpc": float(b_ratio) if math.isfinite(b_ratio) else None,
+            "best_m0_reversals_ratio_over_nmpc": (
+                b_sum["m0_reversals_per_100s"] / n_sum["m0_reversals_per_100s"]
+                if n_sum["m0_reversals_per_100s"] > 0 else None
+            ),
             "goal_met": bool(speedup >= TARGETS["nmpc_speedup"]
                              and ratio <= TARGETS["rmse_ratio_sac_over_nmpc"]),
+            "best_goal_met": bool(
+                b_speedup >= TARGETS["best_sac_speedup"]
+                and b_ratio <= TARGETS["best_sac_rmse_ratio_over_nmpc"]
+                and b_sum["m0_reversals_per_100s"] <= n_sum["m0_reversals_per_100s"]
+            ),
             "load_average_before": load_before,
             "load_average_after": load_average(),
-        })
+        }
+        if long_sum is not None:
+            row["best_rmse_ratio_over_nmpc_equal_horizon"] = (
+                b_sum["rmse_m"] / long_sum["rmse_m"] if long_sum["rmse_m"] > 0 else None
+            )
+            row["best_speedup_equal_horizon"] = long_sum["step_ms_median"] / b_sum[
+                "step_ms_median"]
+        rows.append(row)
     head = next((r for r in rows if r["scenario"] == "true-params"), rows[0])
     return {
         "scenario": head["scenario"],
@@ -178,6 +265,11 @@ def run_baseline(
                  f"{TARGETS['rmse_ratio_sac_over_nmpc']:g} x the NMPC's position RMSE"),
         "goal_met": head["goal_met"],
         "goal_met_all_scenarios": all(r["goal_met"] for r in rows),
+        "best_goal": (f"best SAC at least {TARGETS['best_sac_speedup']:g} x faster per step, "
+                      f"at most {TARGETS['best_sac_rmse_ratio_over_nmpc']:g} x the NMPC's "
+                      "position RMSE and no more m0 reversals, in every scenario"),
+        "best_goal_met_all_scenarios": all(r["best_goal_met"] for r in rows),
+        "best_configurations": dict(BEST_SAC),
         "settings": {
             "horizon_s": float(c.horizon),
             "ts": float(c.ts),

@@ -12,6 +12,9 @@ TARGETS = {
     "horizon_linearity_max_relative_residual": 0.10,
     "nmpc_speedup": 100.0,
     "rmse_ratio_sac_over_nmpc": 1.5,
+    "best_sac_rmse_ratio_over_nmpc": 1.2,
+    "best_sac_speedup": 20.0,
+    "best_sac_adaptive_median_ms": 1.0,
 }
 """The speed targets (2-core machine, one process); see
 [`evaluate_targets`][asap.bench.targets.evaluate_targets]."""
@@ -77,4 +80,27 @@ def evaluate_targets(
                    TARGETS["rmse_ratio_sac_over_nmpc"], baseline["rmse_ratio_sac_over_nmpc"],
                    "x"),
         ]
+        rows = baseline.get("scenarios", [])
+        if rows and "best_sac" in rows[0]:
+            ratios = [r["best_rmse_ratio_over_nmpc"] for r in rows]
+            adaptive = [r["best_sac"]["step_ms_median"] for r in rows
+                        if r["scenario"].startswith("adaptive")]
+            out += [
+                target("best_sac_rmse_ratio_over_nmpc",
+                       "best SAC position RMSE / NMPC position RMSE, worst scenario",
+                       TARGETS["best_sac_rmse_ratio_over_nmpc"],
+                       None if None in ratios else max(ratios), "x"),
+                target("best_sac_speedup",
+                       "NMPC median step / best SAC median step, worst scenario",
+                       TARGETS["best_sac_speedup"], min(r["best_speedup"] for r in rows), "x",
+                       higher_is_better=True),
+                target("best_sac_m0_reversals_ratio",
+                       "best SAC m0 reversals per 100 s / the NMPC's, worst scenario",
+                       1.0, max(r["best_m0_reversals_ratio_over_nmpc"] or 0.0 for r in rows),
+                       "x"),
+                target("best_sac_adaptive_median_ms",
+                       "best SAC's second-order adaptive step, median, worst scenario",
+                       TARGETS["best_sac_adaptive_median_ms"], max(adaptive, default=None),
+                       "ms"),
+            ]
     return out

@@ -18,7 +18,13 @@ from asap.actuators import as_rate_limits
 from asap.compilation import compile_lowered
 from asap.controller import Controller
 from asap.cost import Cost
-from asap.simulation.closed_loop import check_loop, check_run, closed_loop_steps, initial_carry
+from asap.simulation.closed_loop import (
+    actuated_plant,
+    check_loop,
+    check_run,
+    closed_loop_steps,
+    initial_carry,
+)
 from asap.simulation.plant import DiscretePlant
 from asap.simulation.result import Divergence, SimulationResult, build_result
 from asap.system import System
@@ -113,6 +119,7 @@ def simulate_batch(
         cost, substeps, rate limits and compiler options (e.g. one mapping per sweep
         configuration and SAC order).
     """
+    plant, x0s, rate_limits = actuated_plant(plant, controller, x0s, rate_limits)
     check_loop(plant, controller)
     thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
     x0s = np.atleast_2d(np.asarray(x0s, dtype=np.float64))

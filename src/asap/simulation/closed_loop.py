@@ -6,11 +6,15 @@ reported tracking cost is the integral of eq. (3)'s integrand along the true mot
 [`DiscretePlant`][asap.simulation.plant.DiscretePlant] instead advances by one call of its step
 function per sample ([`plant_step`][asap.simulation.plant.plant_step]).
 
-Actuators can be made slow with ``rate_limits``
-([`asap.actuators.apply_rate_limits`][asap.actuators.apply_rate_limits]):
-the control the plant receives then moves toward the commanded one by at most
-``rate * ts`` per sample, and the controller is told where the actuator really is
-([`with_applied_control`][asap.controller.Controller.with_applied_control]).
+Actuators can be made slow with ``rate_limits``: the plant then sits behind
+rate-limited actuators ([`slow_actuators`][asap.simulation.closed_loop.slow_actuators]) whose
+positions ramp toward the commanded ones at up to their rates, and the controller is told
+what the plant received ([`with_applied_control`][asap.controller.Controller.with_applied_control]).
+A controller whose model carries the actuators as states
+([`asap.actuators.with_actuators`][asap.actuators.with_actuators]) commands their rates, and
+flies the plant behind the same actuators
+([`actuated_plant`][asap.simulation.closed_loop.actuated_plant]):
+what it predicts of them is what they do.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from asap._validation import as_positive, as_vector
-from asap.actuators import apply_rate_limits, as_rate_limits
+from asap.actuators import ActuatedSystem, apply_rate_limits, as_rate_limits, with_actuators
 from asap.compilation import jit
 from asap.controller import Controller
 from asap.cost import Cost
@@ -55,18 +59,30 @@ def closed_loop_steps(
     Jittable and vmappable over runs.
     """
     ts = controller.ts
+    if rate_limits is not None and not np.any(np.isfinite(rate_limits)):
+        rate_limits = None  # every actuator instant
+    follow = None
+    if rate_limits is not None and isinstance(plant, System):
+        follow = slow_actuators(plant, cost, plant_theta, rate_limits, ts, substeps)
     step = None if rate_limits is None else jnp.asarray(np.asarray(rate_limits) * ts)
 
     def run(carry, times):
         def body(carry, t):
             state, x, bad, actuator = carry
             state_new, command, info = controller.cycle(state, t, x)
-            if step is None:
-                u = command
-            else:
-                u = apply_rate_limits(actuator, command, step)
+            if follow is not None:
+                x_next, dcost, u, reached = follow(t, x, actuator, command)
                 state_new = controller.with_applied_control(state_new, u)
-            x_next, dcost = plant_step(plant, cost, plant_theta, t, x, u, ts, substeps)
+            else:
+                if step is None:
+                    # a plant with actuator states stops them at their bounds
+                    u = plant.saturate_at(x, command, ts) if isinstance(
+                        plant, ActuatedSystem) else command
+                else:  # a discrete plant's input jumps, by at most rate * ts a sample
+                    u = apply_rate_limits(actuator, command, step)
+                    state_new = controller.with_applied_control(state_new, u)
+                x_next, dcost = plant_step(plant, cost, plant_theta, t, x, u, ts, substeps)
+                reached = u
             finite = (
                 jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u)) & jnp.isfinite(dcost)
             )
@@ -79,7 +95,7 @@ def closed_loop_steps(
             state_new = jax.tree_util.tree_map(
                 lambda a, b: jnp.where(bad_new, a, b), state, state_new
             )
-            actuator_new = jnp.where(bad_new, actuator, u)
+            actuator_new = jnp.where(bad_new, actuator, reached)
             return (state_new, x_next, bad_new, actuator_new), (
                 x_next, u, dcost, info, bad_new, command,
             )
@@ -87,6 +103,68 @@ def closed_loop_steps(
         return jax.lax.scan(body, carry, times)
 
     return run
+
+
+def slow_actuators(plant: System, cost: Cost, plant_theta, rates: np.ndarray, ts: float,
+                   substeps: int):
+    """One sample of ``plant`` behind rate-limited actuators that follow a command of
+    positions: ``(t, x, actuator, command) -> (x_next, cost increment, mean input,
+    actuator at the end)``.
+
+    The actuators are [`with_actuators`][asap.actuators.with_actuators]' (a held rate
+    ramps each position, stopped at the input bounds), the model a controller with
+    actuator states predicts with, so that a controller that commands positions and one
+    that commands rates fly the same plant. A position moves toward its command at up to
+    its rate and arrives within the sample if it can (the end point is
+    [`apply_rate_limits`][asap.actuators.apply_rate_limits]'); the input reported, and
+    told to the controller, is its mean over the sample, what a zero-order-hold regression
+    sees."""
+    actuated = with_actuators(plant, rate_limits=rates, check=False)
+    lifted = actuated.lift_cost(cost)
+    slow = np.array(actuated.slow_inputs, dtype=int)
+    n = plant.n_states
+
+    def sample(t, x, actuator, command):
+        xa = jnp.concatenate([x, actuator[slow]])
+        v = actuated.follow(xa, command, ts)
+        xa_next, dcost = plant_step(actuated, lifted, plant_theta, t, xa, v, ts, substeps)
+        mean = actuated.mean_input(xa, v, ts)
+        reached = v.at[slow].set(xa_next[n:])
+        return xa_next[:n], dcost, mean, reached
+
+    return sample
+
+
+def actuated_plant(plant, controller: Controller, x0s, rate_limits):
+    """The plant a controller with actuator states flies, and its initial states.
+
+    A controller whose model is an [`ActuatedSystem`][asap.actuators.ActuatedSystem]
+    around a model of ``plant``'s size flies ``plant`` behind the same actuators
+    ([`around`][asap.actuators.ActuatedSystem.around]), from ``x0s`` with the actuators'
+    positions appended where not given; ``rate_limits`` must then be ``None`` or the
+    model's own. Anything else passes unchanged. Returns ``(plant, x0s, rate_limits)``.
+    """
+    model = controller.system
+    if not (isinstance(model, ActuatedSystem) and isinstance(plant, System)
+            and not isinstance(plant, ActuatedSystem)
+            and plant.n_states == model.base.n_states):
+        return plant, x0s, rate_limits
+    if rate_limits is not None:
+        rates = as_rate_limits(rate_limits, plant)
+        own = np.where(np.array(model.kinds) == "rate", model.rates, np.inf)
+        if not np.allclose(rates, own, rtol=1e-12, atol=0.0):
+            raise ValueError(
+                f"rate_limits {rates.tolist()} differ from those of the controller's model "
+                f"{own.tolist()}: the plant flies behind the model's actuators (give "
+                "rate_limits=None, or build the model with these)"
+            )
+    x0s = np.asarray(x0s, dtype=np.float64)
+    if x0s.shape[-1] not in (model.base.n_states, model.n_states):
+        raise ValueError(
+            f"x0 must hold the plant's {model.base.n_states} states or the controller's "
+            f"{model.n_states} (with the actuators' positions), got {x0s.shape[-1]}"
+        )
+    return model.around(plant), model.full_state(x0s), None
 
 
 def initial_carry(controller: Controller, state0, x0):
@@ -241,11 +319,16 @@ def simulate(
     rate_limits:
         ``None`` (default): the plant receives the commanded control. Otherwise the
         largest rate of each input (units per second; a sequence in input order, or a
-        mapping by input name, ``inf`` for unlimited): a slow actuator whose output
-        moves toward the command by at most ``rate * ts`` per sample, starting from
-        the controller's initial control. ``control`` is then what the plant
-        received and ``info["commanded_control"]`` what was asked for; the controller
-        is told the actuator's position.
+        mapping by input name, ``inf`` for unlimited): a slow actuator whose position
+        ramps toward the command at up to its rate (arriving within the sample if it
+        can, stopped at the input bounds), starting from the controller's initial
+        control. ``control`` is then the actuator's mean over each sample, what the
+        plant received, and ``info["commanded_control"]`` what was asked for; the
+        controller is told that mean. A controller whose model has actuator states
+        ([`asap.actuators.with_actuators`][asap.actuators.with_actuators]) needs none:
+        the plant flies behind the model's actuators, from ``x0`` with their positions
+        appended (at zero, clipped to the bounds) unless given, and the result holds
+        the model's states and inputs (the positions, and their rates).
     progress:
         Show a progress bar (loop engine).
     divergence:
@@ -270,6 +353,7 @@ def simulate(
     meta:
         Extra entries for the result's ``meta``.
     """
+    plant, x0, rate_limits = actuated_plant(plant, controller, x0, rate_limits)
     check_loop(plant, controller)
     x0 = jnp.asarray(as_vector("x0", x0, plant.n_states))
     t_final = as_positive("t_final", t_final)
@@ -324,7 +408,13 @@ def run_loop(
     step = jit(
         lambda t, x, u: plant_step(plant, cost, plant_theta, t, x, u, controller.ts, substeps)
     )
+    if rates is not None and not np.any(np.isfinite(rates)):
+        rates = None  # every actuator instant
     limit = None if rates is None else jnp.asarray(rates * controller.ts)
+    follow = None
+    if rates is not None and isinstance(plant, System):
+        follow = jit(slow_actuators(plant, cost, plant_theta, rates, controller.ts, substeps))
+    end_stops = jit(lambda x, u: plant.saturate_at(x, u, controller.ts))
     tell = jit(controller.with_applied_control)
     state, x = state0, x0
     actuator = jnp.asarray(controller.last_control(state0))
@@ -348,12 +438,17 @@ def run_loop(
         start = time.perf_counter()
         state_new, command, info = jax.block_until_ready(cycle(state, t, x))
         cycle_times.append(time.perf_counter() - start)
-        if limit is None:
-            u = command
-        else:
-            u = apply_rate_limits(actuator, command, limit)
+        if follow is not None:
+            x_next, dcost, u, reached = follow(t, x, actuator, command)
             state_new = tell(state_new, u)
-        x_next, dcost = step(t, x, u)
+        else:
+            if limit is None:
+                u = end_stops(x, command) if isinstance(plant, ActuatedSystem) else command
+            else:
+                u = apply_rate_limits(actuator, command, limit)
+                state_new = tell(state_new, u)
+            x_next, dcost = step(t, x, u)
+            reached = u
         finite = bool(jnp.all(jnp.isfinite(x_next))) and bool(jnp.all(jnp.isfinite(u)))
         if not (finite and bool(jnp.isfinite(dcost))):
             bad = True
@@ -361,7 +456,7 @@ def run_loop(
             command = jnp.zeros_like(command)
         else:
             state = state_new
-            actuator = u
+            actuator = reached
         xs.append(x_next)
         us.append(u)
         commands.append(command)

@@ -6,12 +6,32 @@ from typing import Any
 
 import numpy as np
 
+from asap.actuators import ActuatedSystem, with_actuators
 from asap.adaptive import AdaptiveSAC
 from asap.controller import SAC
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.studies.settings import StudyConfig
 from asap.studies.spec import StudySpec
 from asap.system import System
+
+CONFIGURATIONS = ("paper", "actuator-aware")
+"""The named SAC configurations of a study (``ControllerSettings.configuration``)."""
+
+
+def controller_model(spec: StudySpec, config: StudyConfig) -> System:
+    """What SAC predicts with: the study's model, and in the ``"actuator-aware"``
+    configuration that model behind the plant's rate-limited actuators."""
+    name = config.controller.configuration
+    if name not in CONFIGURATIONS:
+        raise ValueError(f"configuration must be one of {CONFIGURATIONS}, got {name!r}")
+    if name == "paper":
+        return spec.controller_model
+    if config.plant.rate_limits is None:
+        raise ValueError(
+            "the actuator-aware configuration needs the plant's rate_limits (its actuators "
+            "are then states of the model)"
+        )
+    return with_actuators(spec.controller_model, rate_limits=config.plant.rate_limits)
 
 
 def default_estimator(model: System, config: StudyConfig) -> OnlineEstimator:
@@ -29,12 +49,13 @@ def study_estimator(spec: StudySpec, config: StudyConfig) -> OnlineEstimator:
     [`default_estimator`][asap.studies.controllers.default_estimator] of its model."""
     if spec.estimator is not None:
         return spec.estimator(config)
-    return default_estimator(spec.controller_model, config)
+    return default_estimator(controller_model(spec, config), config)
 
 
 def make_sac(spec: StudySpec, config: StudyConfig, order: int) -> SAC:
-    """The study's SAC controller: its model (``spec.controller_model``), cost, settings
-    and input map."""
+    """The study's SAC controller: its model
+    ([`controller_model`][asap.studies.controllers.controller_model]), cost, settings and
+    input map."""
     c = config.controller
     nominal = c.nominal if isinstance(c.nominal, str) else np.asarray(c.nominal)
     kwargs: dict[str, Any] = {}
@@ -42,9 +63,11 @@ def make_sac(spec: StudySpec, config: StudyConfig, order: int) -> SAC:
         kwargs["max_duration"] = c.max_duration
     if c.tau_window is not None:
         kwargs["tau_window"] = c.tau_window
+    model = controller_model(spec, config)
+    cost = model.lift_cost(spec.cost) if isinstance(model, ActuatedSystem) else spec.cost
     return SAC(
-        spec.controller_model,
-        spec.cost,
+        model,
+        cost,
         c.horizon,
         c.ts,
         order=order,

@@ -14,6 +14,7 @@ which the summary repeats.
 
 from __future__ import annotations
 
+import json
 import math
 import shlex
 from collections.abc import Sequence
@@ -57,6 +58,18 @@ QUICK_DURATION = 60.0
 QUICK_SEEDS = 1
 EXAMPLE_RATE_LIMITS = (0.005, 0.02)
 """A slow mass shifter (5 mm/s) and buoyancy pump (20 g/s): an example for ``rate_limits``."""
+ACTUATED_HORIZON = 10.0
+"""The actuator-aware configuration's horizon (s): the time the buoyancy pump, which drives
+the dives, needs to cross its range at 20 g/s (0.2 kg); a single-action prediction is linear
+in its length, so a long one is cheap."""
+ACTUATED_NOMINAL = "zero"
+"""Between actions the actuators hold their positions (zero rate)."""
+
+
+def actuated_R_diag(rate_limits: Sequence[float]) -> tuple[float, ...]:
+    """``R = 10 diag(1 / rate_max^2)``: each rate weighed by its limit, with the scale of
+    the paper configuration's ``R`` (which weighs each position by its range)."""
+    return tuple(R_SCALE / float(r) ** 2 for r in rate_limits)
 
 CHOICES = """\
 - **Initial state** x0 = (0, 0, 0, 0.2 m/s, 0, 0): on the reference at the surface,
@@ -84,11 +97,15 @@ CHOICES = """\
   (1 +- zeta) theta*); mixed, each parameter off by zeta in a random direction (fixed
   seeds; the +zeta and -zeta patterns of one seed are mirror images).
 - **Run length** 400 s (four dives); "after 100 s" skips the first dive.
-- **Actuators**: instant unless `rate_limits` is given. Then the plant receives a
-  control that moves toward the command by at most rate x ts per sample, and the
-  estimator regresses on that applied control (what the actuator's position sensor
-  would report); SAC's prediction still assumes actuators that follow its commands
-  (a rate-aware SAC would need the actuators in its model).
+- **Actuators**: instant unless `rate_limits` is given. Then the plant's actuators ramp
+  toward their commands at up to those rates, and by default SAC runs its
+  **actuator-aware configuration**: rp1 and m0 are states of its model
+  (`asap.actuators.with_actuators`), its inputs their rates bounded by the limits,
+  T = 10 s (the time the pump needs to cross its 0.2 kg range at 20 g/s; 3 and 6 s
+  left m0 at a bound 28 % and 9 % of the time), nominal "zero" (hold the actuators),
+  R = 10 diag(1/rate_max^2) (each rate weighed by its limit, the scale of the
+  paper's R); the estimator regresses on the actuators' positions. The paper's SAC
+  with slow actuators is `--configuration paper`.
 - **Oracle**: SAC with the true parameters, one run (it has no error to vary).
 - **Diverged**: stopped on a non-finite value, or a position error above 5 m.
 """
@@ -114,9 +131,31 @@ def glider_config(
     rate_limits: Sequence[float] | None = None,
     duration: float | None = None,
     zetas: Sequence[float] = ZETAS,
+    configuration: str | None = None,
     **overrides: Any,
 ) -> StudyConfig:
-    """The study's configuration (``quick``: 60 s runs, one mixed pattern per zeta)."""
+    """The study's configuration (``quick``: 60 s runs, one mixed pattern per zeta).
+
+    ``configuration`` names SAC's: ``"paper"`` (the default with instant actuators) or
+    ``"actuator-aware"`` (the default with ``rate_limits``: the actuators in the model,
+    a horizon of [`ACTUATED_HORIZON`][asap.studies.glider.ACTUATED_HORIZON], the rates
+    weighed by [`actuated_R_diag`][asap.studies.glider.actuated_R_diag]).
+    """
+    if configuration is None:
+        configuration = "paper" if rate_limits is None else "actuator-aware"
+    if configuration == "actuator-aware":
+        if rate_limits is None:
+            raise ValueError("the actuator-aware configuration needs rate_limits")
+        controller = ControllerSettings(
+            horizon=ACTUATED_HORIZON, ts=TS, Q_diag=Q_DIAG, P_diag=P_DIAG,
+            R_diag=actuated_R_diag(rate_limits), nominal=ACTUATED_NOMINAL,
+            configuration=configuration,
+        )
+    else:
+        controller = ControllerSettings(
+            horizon=HORIZON, ts=TS, Q_diag=Q_DIAG, P_diag=P_DIAG, R_diag=R_DIAG,
+            nominal=NOMINAL, configuration=configuration,
+        )
     return study_config(
         "glider",
         quick=quick,
@@ -129,10 +168,7 @@ def glider_config(
         zetas=zetas,
         orders=orders,
         overrides=overrides,
-        controller=ControllerSettings(
-            horizon=HORIZON, ts=TS, Q_diag=Q_DIAG, P_diag=P_DIAG, R_diag=R_DIAG,
-            nominal=NOMINAL,
-        ),
+        controller=controller,
         estimator=EstimatorSettings(p0=P0),
         plant=PlantSettings(
             x0=X0,
@@ -237,14 +273,59 @@ def actuator_paragraph(oracle: dict, config: StudyConfig) -> str:
             f"(e.g. `--rate-limits {EXAMPLE_RATE_LIMITS[0]} {EXAMPLE_RATE_LIMITS[1]}`: "
             "5 mm/s for the mass, 20 g/s for the pump)."
         )
-    return (
+    aware = config.controller.configuration == "actuator-aware"
+    head = (
         f"Actuators: rate-limited ({config.plant.rate_limits[0]:g} m/s for rp1, "
-        f"{config.plant.rate_limits[1]:g} kg/s for m0); {stats} (applied control). The oracle's "
-        f"RMSE is {fmt(oracle['rmse_position_m'])} m here: SAC predicts with actuators "
-        "that follow its commands and plans bursts that a slow actuator cannot deliver, so "
-        "its tracking does not survive slow actuators, adaptive or not. A rate-aware SAC "
-        "would carry rp1 and m0 as states of its model with their rates as inputs."
+        f"{config.plant.rate_limits[1]:g} kg/s for m0); {stats} (the actuators' positions). "
+        f"The oracle's RMSE is {fmt(oracle['rmse_position_m'])} m here"
     )
+    if not aware:
+        return head + (
+            ": the paper's SAC predicts with actuators that follow its commands and plans "
+            "bursts that a slow actuator cannot deliver. The actuator-aware configuration "
+            "(`--configuration actuator-aware`, the default with rate limits) carries rp1 and "
+            "m0 as states of its model, with their rates as inputs."
+        )
+    return head + (
+        f", with the actuator-aware configuration: rp1 and m0 are states of SAC's model and "
+        f"its inputs their rates, bounded by the limits, so that every plan and every "
+        f"applied rate keeps the actuators in their bounds; T = "
+        f"{config.controller.horizon:g} s, the time the pump needs to cross its range, and "
+        f"R weighs each rate by its limit." + instant_comparison(oracle, config)
+    )
+
+
+def instant_comparison(oracle: dict, config: StudyConfig) -> str:
+    """The oracle against the committed instant-actuator study and the NMPC, where their
+    result files are at hand (``benchmarks/results/``)."""
+    root = Path(__file__).resolve().parents[3] / "benchmarks" / "results"
+    parts = []
+    try:
+        rows = json.loads((root / "glider" / "metrics.json").read_text())
+        instant = next(r for r in rows if r["variant"] == "oracle"
+                       and r["controller"] == oracle["controller"])
+        parts.append(
+            f" With instant actuators (the committed study, {instant['duration_s']:g} s) the "
+            f"paper's oracle tracks at {fmt(instant['rmse_position_m'])} m and reverses m0 "
+            f"{instant['m0_reversals_per_100s']:.0f} times per 100 s."
+        )
+    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        pass
+    for name in ("nmpc-400s.json", "nmpc-60s.json"):
+        try:
+            data = json.loads((root / name).read_text())["baseline"]
+            r = next(r for r in data["scenarios"] if r["scenario"] == "rate-limited")
+        except (OSError, ValueError, KeyError, TypeError, StopIteration):
+            continue
+        parts.append(
+            f" The NMPC with rate constraints (T = {r['nmpc']['horizon_s']:g} s, "
+            f"{r['duration_s']:g} s run, `{name}`) tracks at {fmt(r['nmpc']['rmse_m'])} m with "
+            f"{r['nmpc']['m0_reversals_per_100s']:.0f} m0 reversals per 100 s; the "
+            f"actuator-aware SAC there at {fmt(r['best_sac']['rmse_m'])} m with "
+            f"{r['best_sac']['m0_reversals_per_100s']:.0f}."
+        )
+        break
+    return "".join(parts)
 
 
 def parameter_paragraph(adaptive: list[dict], tolerance: float = 0.1) -> str:
@@ -283,6 +364,7 @@ def run_glider_study(
     rate_limits: Sequence[float] | None = None,
     duration: float | None = None,
     zetas: Sequence[float] = ZETAS,
+    configuration: str | None = None,
     save_runs: bool = True,
     cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
     **overrides: Any,
@@ -311,6 +393,10 @@ def run_glider_study(
         Run length in s (default 400, or 60 with ``quick``).
     zetas:
         Initial relative parameter errors.
+    configuration:
+        SAC's configuration, ``"paper"`` or ``"actuator-aware"`` (see
+        [`glider_config`][asap.studies.glider.glider_config]); by default the paper's with
+        instant actuators and the actuator-aware one with ``rate_limits``.
     save_runs:
         Also save the uniform-error and oracle runs as ``.npz``.
     cache_dir:
@@ -327,7 +413,7 @@ def run_glider_study(
     """
     config = glider_config(
         quick=quick, seeds=seeds, orders=orders, rate_limits=rate_limits, duration=duration,
-        zetas=zetas, **overrides,
+        zetas=zetas, configuration=configuration, **overrides,
     )
     command = ["asap", "reproduce", "glider", "--out", str(out_dir)]
     if quick:
@@ -338,6 +424,8 @@ def run_glider_study(
         command += ["--orders", *map(str, orders)]
     if rate_limits is not None:
         command += ["--rate-limits", *map(str, rate_limits)]
+    if configuration is not None:
+        command += ["--configuration", configuration]
     return run_study(
         glider_spec(), config, out_dir, progress=progress, command=shlex.join(command),
         save_runs=save_runs, cache_dir=cache_dir,

@@ -50,6 +50,22 @@ def input_switching(
     return out
 
 
+def physical_inputs(result: SimulationResult, names: Sequence[str]) -> np.ndarray:
+    """The inputs ``names`` the plant received over each sample, ``(K, m)``.
+
+    A run whose model carries the actuators as states
+    ([`asap.actuators.with_actuators`][asap.actuators.with_actuators]) commands their
+    rates: its inputs are the actuators' positions, averaged over each sample (a held
+    rate ramps them, so the mean is the midpoint). Any other run's are its controls.
+    """
+    if all(n in result.state_names for n in names) and not all(
+        n in result.input_names for n in names
+    ):
+        idx = [result.state_names.index(n) for n in names]
+        return 0.5 * (result.state[:-1, idx] + result.state[1:, idx])
+    return np.asarray(result.control)
+
+
 def position_error(result: SimulationResult, position: tuple[int, int]) -> np.ndarray:
     """Distance from the reference position at every sample, ``(K + 1,)``."""
     idx = list(position)
@@ -104,7 +120,8 @@ def run_metrics(
     }
     row.update(
         input_switching(
-            result.control, config.controller.ts, spec.plant.lower, spec.plant.upper,
+            physical_inputs(result, spec.plant.input_names), config.controller.ts,
+            spec.plant.lower, spec.plant.upper,
             spec.plant.input_names,
         )
     )

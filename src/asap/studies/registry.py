@@ -38,7 +38,7 @@ class Study:
     returns its summary (with ``markdown``, the text of ``summary.md``)."""
     options: tuple[str, ...]
     """The options ``run`` takes beyond ``progress``: a subset of ``quick``, ``seeds``,
-    ``orders`` and ``rate_limits``."""
+    ``orders``, ``rate_limits`` and ``configuration``."""
     config: Callable[..., StudyConfig] | None = None
     """The configuration factory of a parameter-error study (``None`` otherwise)."""
     spec: Callable[[], StudySpec] | None = None
@@ -68,7 +68,7 @@ STUDIES: dict[str, Study] = {
             "glider",
             "the gliding robotic fish, the paper's Figs. 3 and 4",
             glider.run_glider_study,
-            options=("quick", "seeds", "orders", "rate_limits"),
+            options=("quick", "seeds", "orders", "rate_limits", "configuration"),
             config=glider.glider_config,
             spec=glider.glider_spec,
         ),

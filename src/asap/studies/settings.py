@@ -47,6 +47,11 @@ class ControllerSettings:
     """The application-time search window (s); ``None``: the whole horizon."""
     tau_exponent: float = 1.6
     """``beta`` of the application-time criterion."""
+    configuration: str = "paper"
+    """``"paper"``: SAC plans with the plant's model, its actuators instant (the paper's
+    controller). ``"actuator-aware"``: with the plant's ``rate_limits`` in its model
+    ([`asap.actuators.with_actuators`][asap.actuators.with_actuators]), commanding the
+    actuators' rates (``R_diag`` then weighs rates)."""
 
 
 @dataclass(frozen=True)
