@@ -65,7 +65,7 @@ from asap.search import (
 )
 from asap.system import System
 
-NominalMode = Literal["zero", "last"]
+NominalMode = Literal["zero", "last", "hold"]
 
 MAX_HORIZON_STEPS = 1_000_000
 """The most prediction steps a horizon may hold (a cycle's time grows with them)."""
@@ -260,12 +260,15 @@ class SAC(RealtimeMixin):
         It weighs the action in (10); first-order SAC's action is set mostly by
         ``desired_sensitivity``.
     nominal:
-        The default control, where no action is committed: ``"zero"``, ``"last"``
-        (the control applied over the previous sample), a constant vector, or a feedback
-        ``kappa(x, t) -> u`` (a JAX function, such as an LQR's
-        ``u_r - K (x - x_r)``; see [`asap.lqr`][asap.lqr]), held over each sample from the
-        state at its start and clipped to the bounds. With a feedback the adjoints are the
-        closed loop's and (8) gains its terms
+        The default control, where no action is committed: ``"zero"``; ``"hold"``, the
+        control in force before each such step (the last committed action before it, or
+        the control applied over the previous sample: an actuator that keeps its
+        setting); ``"last"``, the control applied when the step entered the horizon, so
+        that the controls of the last horizon repeat where no action replaced them; a
+        constant vector; or a feedback ``kappa(x, t) -> u`` (a JAX function, such as an
+        LQR's ``u_r - K (x - x_r)``; see [`asap.lqr`][asap.lqr]), held over each sample
+        from the state at its start and clipped to the bounds. With a feedback the
+        adjoints are the closed loop's and (8) gains its terms
         ([`with_feedback_nominal`][asap.insertion.with_feedback_nominal]).
 
     Other Parameters
@@ -407,10 +410,10 @@ class SAC(RealtimeMixin):
             self.feedback = nominal
             self.nominal = "feedback"
         elif isinstance(nominal, str):
-            if nominal not in ("zero", "last"):
+            if nominal not in ("zero", "last", "hold"):
                 raise ValueError(
-                    f"nominal must be 'zero', 'last', a vector or a function (x, t) -> u, "
-                    f"got {nominal!r}"
+                    f"nominal must be 'zero', 'last', 'hold', a vector or a function "
+                    f"(x, t) -> u, got {nominal!r}"
                 )
             self.nominal: str | np.ndarray = nominal
         else:
@@ -655,13 +658,22 @@ class SAC(RealtimeMixin):
         """Recede by one sample: keep what is committed beyond it, default after."""
         sps = self.settings.samples_per_step
         applied = plan.applied_control
-        fill = applied if (isinstance(self.nominal, str) and self.nominal == "last") else (
-            self.default_nominal()
-        )
+        mode = self.nominal if isinstance(self.nominal, str) else None
+        fill = applied if mode in ("last", "hold") else self.default_nominal()
         planned = jnp.concatenate(
             [plan.controls[sps:], jnp.broadcast_to(fill, (sps, self.system.n_inputs))], axis=0
         )
         committed = jnp.concatenate([plan.committed[sps:], jnp.zeros(sps, dtype=bool)])
+        if mode == "hold":
+            # a step no action holds gets the control in force before it: what will act
+            # there if no later cycle commits anything, so the prediction stays what the
+            # plant will get; "last" instead keeps the control applied as the step
+            # entered, a horizon old by the time it acts (a wrong model's first actions
+            # then come back every horizon)
+            steps = jnp.arange(committed.shape[0])
+            before = jax.lax.cummax(jnp.where(committed, steps, -1))
+            planned = jnp.where((before >= 0)[:, None], planned[jnp.maximum(before, 0)],
+                                applied)
         return state._replace(last_control=applied, planned=planned, committed=committed)
 
     def cycle(self, state: ControllerState, t, x) -> tuple[ControllerState, jax.Array, CycleInfo]:
