@@ -119,7 +119,8 @@ def median(values: list[float]) -> float | None:
 def zetas_of(rows) -> list[float]:
     seen: list[float] = []
     for r in rows:
-        if r["variant"] != "oracle" and not any(math.isclose(r["zeta"], z) for z in seen):
+        if (r["variant"] != "oracle" and r["pattern"] != "unknown"
+                and not any(math.isclose(r["zeta"], z) for z in seen)):
             seen.append(r["zeta"])
     return seen
 
@@ -158,6 +159,46 @@ def study_table(name: str, command: str | None = None) -> str:
         provenance(timing["machine_at_start"],
                    f"`{command}`, {timing['wall_s']:.0f} s wall time"),
     ])
+
+
+def unknown_starts() -> str:
+    """The completely unknown starts of both studies (theta(0) within a factor of the
+    truth), against the targets: adaptive within 2 x the oracle, better than non-adaptive."""
+    body, machines = [], []
+    for name in ("glider", "fish"):
+        rows = [r for r in study_rows(name) if r["controller"] == "sac2"]
+        runs = [r for r in rows if r["pattern"] == "unknown"]
+        if not runs:
+            continue
+        oracle = find(rows, "oracle")["rmse_position_m"]
+        a = sorted(r["rmse_position_m"] for r in runs if r["variant"] == "adaptive")
+        n = sorted(r["rmse_position_m"] for r in runs if r["variant"] == "non-adaptive")
+        pairs = {}
+        for r in runs:
+            pairs.setdefault(r["seed"], {})[r["variant"]] = r
+        better = sum(p["adaptive"]["rmse_position_m"] < p["non-adaptive"]["rmse_position_m"]
+                     for p in pairs.values())
+        lost = [sum(r["diverged"] or r.get("lost_circle", False) for r in runs
+                    if r["variant"] == v) for v in ("adaptive", "non-adaptive")]
+        start = median(sorted(r["initial_param_rel_error"] for r in runs
+                              if r["variant"] == "adaptive"))
+        end = median(sorted(r["final_param_rel_error"] for r in runs
+                            if r["variant"] == "adaptive"))
+        body.append([name, str(len(a)), num(oracle), f"{num(median(a))} [{num(a[-1])}]",
+                     f"{sum(v <= 2.0 * oracle for v in a)} of {len(a)}",
+                     f"{num(median(n))} [{num(n[-1])}]", f"{better} of {len(pairs)}",
+                     f"{lost[0]} / {lost[1]}", f"{num(start)} -> {num(end)}"])
+        machines.append((load(f"{name}/timing.json")["machine_at_start"], name))
+    if not body:
+        raise FileNotFoundError("no completely unknown runs in the studies' metrics.json")
+    head = ["study", "draws", "oracle", "adaptive: median [max]", "adaptive within 2 × oracle",
+            "non-adaptive: median [max]", "adaptive better than non-adaptive",
+            "lost: adaptive / non-adaptive", "parameter error, median: start -> end"]
+    lines = ["Position RMSE in m over the whole run, second-order SAC, each parameter drawn "
+             "log-uniformly within a factor of 10 of the truth (sign kept):", "",
+             table(head, body), ""]
+    lines += [provenance(m, f"`asap reproduce {n}`") for m, n in machines]
+    return "\n".join(lines)
 
 
 def cart_pendulum_table() -> str:
@@ -309,7 +350,27 @@ def headline() -> str:
     ]
     data = bench()
     baseline = data.get("baseline")
-    if baseline and "scenarios" in baseline:
+    extra = []
+    if (RESULTS / "nmpc-60s.json").is_file():
+        nmpc = load("nmpc-60s.json")
+        rows = []
+        for r in nmpc["baseline"]["scenarios"]:
+            b = r["best_sac"]
+            rows.append([r["scenario"], num(r["nmpc"]["rmse_m"]), num(r["sac"]["rmse_m"]),
+                         f"{num(b['rmse_m'])} ({b['configuration']}, T = {b['horizon_s']:g} s)",
+                         f"{r['nmpc']['step_ms_median']:.1f} ms",
+                         f"{b['step_ms_median']:.2f} ms", f"{r['best_speedup']:.0f} ×"])
+        parts += [
+            "",
+            f"**Against nonlinear MPC** (CasADi and IPOPT, the glider, "
+            f"{nmpc['baseline']['duration_s']:g} s per scenario, the same plant, cost and "
+            "bounds; slow actuators: 5 mm/s and 20 g/s):",
+            "",
+            table(["scenario", "NMPC RMSE, m", "paper SAC RMSE, m", "best SAC RMSE, m",
+                   "NMPC step", "best SAC step", "speed-up"], rows),
+        ]
+        extra = [provenance(nmpc["machine"], "NMPC against SAC")]
+    elif baseline and "scenarios" in baseline:
         rows = []
         for r in baseline["scenarios"]:
             rows.append([r["scenario"], f"{r['nmpc']['step_ms_median']:.1f} ms",
@@ -326,6 +387,7 @@ def headline() -> str:
     parts += [
         "",
         provenance(data["machine"], "Measured"),
+        *extra,
     ]
     return "\n".join(parts)
 
@@ -372,6 +434,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "glider-slow-study": lambda: study_table(
         "glider-rate-limited", "asap reproduce glider --rate-limits 0.005 0.02"),
     "nmpc-baseline": nmpc_baseline,
+    "unknown-starts": unknown_starts,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,

@@ -76,7 +76,7 @@ def test_quick_study_writes_complete_files(quick_study):
 def test_quick_metrics_are_well_formed(quick_study):
     out, summary = quick_study
     rows = json.loads((out / "metrics.json").read_text())
-    assert len(rows) == 1 + len(ZETAS) * 2 * 2
+    assert len(rows) == 1 + len(ZETAS) * 2 * 2 + 2  # and one completely unknown start
     for r in rows:
         assert REQUIRED_KEYS <= set(r), sorted(REQUIRED_KEYS - set(r))
         assert r["system"] == "fish" and r["controller"] == "sac2"

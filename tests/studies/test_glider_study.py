@@ -16,7 +16,7 @@ from study_outputs import assert_complete_outputs
 
 import asap
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
-from asap.studies.cases import make_cases, sign_pattern
+from asap.studies.cases import make_cases, sign_pattern, unknown_start
 from asap.studies.glider import ZETAS, glider_config, run_glider_study
 from asap.studies.metrics import input_switching
 from asap.studies.settings import StudyConfig
@@ -60,8 +60,9 @@ def test_quick_metrics_are_well_formed(quick_study):
     out, summary = quick_study
     rows = json.loads((out / "metrics.json").read_text())
     assert isinstance(rows, list)
-    # oracle once, then per zeta: uniform + one mixed pattern, adaptive and non-adaptive
-    assert len(rows) == 1 + len(ZETAS) * 2 * 2
+    # oracle once, then per zeta: uniform + one mixed pattern, adaptive and non-adaptive,
+    # then one completely unknown start, adaptive and non-adaptive
+    assert len(rows) == 1 + len(ZETAS) * 2 * 2 + 2
     for r in rows:
         assert REQUIRED_KEYS | SWITCHING_KEYS <= set(r), sorted(REQUIRED_KEYS - set(r))
         assert r["system"] == "glider" and r["controller"] == "sac2"
@@ -75,8 +76,11 @@ def test_quick_metrics_are_well_formed(quick_study):
         assert 0 <= r["m0_time_at_bounds"] <= 1 and r["m0_reversals"] >= 0
     variants = [r["variant"] for r in rows]
     assert variants.count("oracle") == 1
-    assert variants.count("adaptive") == variants.count("non-adaptive") == 2 * len(ZETAS)
-    assert {r["zeta"] for r in rows if r["variant"] != "oracle"} == set(ZETAS)
+    assert variants.count("adaptive") == variants.count("non-adaptive") == 2 * len(ZETAS) + 1
+    assert {r["zeta"] for r in rows if r["pattern"] not in ("none", "unknown")} == set(ZETAS)
+    assert [r["zeta"] for r in rows if r["pattern"] == "unknown"] == [10.0, 10.0]
+    assert "completely unknown parameters" in summary["markdown"]
+    assert "runs that lose the track" in summary["markdown"]
     assert {r["seed"] for r in rows if r["variant"] != "oracle"} == {None, 0}
     # the non-adaptive controller never moves its parameters
     for r in rows:
@@ -118,7 +122,8 @@ def test_cases_cover_uniform_and_fixed_mixed_patterns():
     theta = np.arange(1.0, 19.0)
     config = glider_config(seeds=3)
     cases = make_cases(theta, config)
-    assert len(cases) == 1 + len(ZETAS) * (1 + 3) * 2
+    assert config.cases.unknown_seeds == 10
+    assert len(cases) == 1 + len(ZETAS) * (1 + 3) * 2 + 10 * 2
     assert cases[0].variant == "oracle" and np.array_equal(cases[0].theta0, theta)
     uniform = [c for c in cases if c.pattern == "uniform"]
     for c in uniform:
@@ -128,6 +133,16 @@ def test_cases_cover_uniform_and_fixed_mixed_patterns():
         rel = c.theta0 / theta - 1
         np.testing.assert_allclose(np.abs(rel), abs(c.zeta))
         assert np.any(rel > 0) and np.any(rel < 0)
+    # completely unknown: within a factor of 10 of the truth, signs kept, spread over it
+    unknown = [c for c in cases if c.pattern == "unknown" and c.variant == "adaptive"]
+    assert len(unknown) == 10 and all(c.zeta == 10.0 for c in unknown)
+    exponents = np.log10(np.stack([c.theta0 for c in unknown]) / theta)
+    assert np.all(np.abs(exponents) <= 1.0)
+    assert exponents.min() < -0.8 and exponents.max() > 0.8
+    np.testing.assert_array_equal(unknown_start(theta, 10.0, 3, 7),
+                                  unknown_start(theta, 10.0, 3, 7))
+    signed = np.array([-2.0, 3.0, -0.5])
+    assert np.all(np.sign(unknown_start(signed, 10.0, 0, 7)) == np.sign(signed))
     # fixed: the same seed gives the same pattern, different seeds differ
     np.testing.assert_array_equal(sign_pattern(18, 1, 7), sign_pattern(18, 1, 7))
     assert not np.array_equal(sign_pattern(18, 1, 7), sign_pattern(18, 2, 7))

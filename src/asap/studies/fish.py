@@ -470,7 +470,8 @@ def discussion(rows: list[dict], config: StudyConfig) -> str:
                 "and only its time scale is wrong; an estimate that corrects some lumps "
                 "and not the others no longer has that balance."
             )
-        adaptive = [r for r in rows if r["controller"] == c and r["variant"] == "adaptive"]
+        adaptive = [r for r in rows if r["controller"] == c and r["variant"] == "adaptive"
+                    and r["pattern"] != "unknown"]
         if adaptive:
             lines.append(parameter_paragraph(adaptive))
     lines.append(

@@ -235,7 +235,8 @@ def discussion(rows: list[dict], config: StudyConfig) -> str:
                     f"(worst {fmt(nr.max())}); adaptive better in {better} of {len(am)}."
                 )
             lines.append(text)
-        adaptive = [r for r in rows if r["controller"] == c and r["variant"] == "adaptive"]
+        adaptive = [r for r in rows if r["controller"] == c and r["variant"] == "adaptive"
+                    and r["pattern"] != "unknown"]
         late_all = [r["rmse_position_after_100s_m"] for r in adaptive]
         if late is not None and late_all and None not in late_all:
             lines.append(
@@ -268,10 +269,11 @@ def actuator_paragraph(oracle: dict, config: StudyConfig) -> str:
     if config.plant.rate_limits is None:
         return (
             f"Actuators: these runs assume instant actuators, and SAC uses them: {stats}. "
-            "SAC's single actions are short bursts on top of the held control. Whether the "
-            "result survives slow actuators is measured with `rate_limits` "
+            "SAC's single actions are short bursts on top of the held control. Slow "
+            "actuators are flown with `rate_limits` "
             f"(e.g. `--rate-limits {EXAMPLE_RATE_LIMITS[0]} {EXAMPLE_RATE_LIMITS[1]}`: "
-            "5 mm/s for the mass, 20 g/s for the pump)."
+            "5 mm/s for the mass, 20 g/s for the pump), by the actuator-aware configuration "
+            "that has them in its model."
         )
     aware = config.controller.configuration == "actuator-aware"
     head = (

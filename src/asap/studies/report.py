@@ -214,6 +214,105 @@ def expectation_check(facts: list[dict], controller: str, rows: list[dict],
     return "\n".join(lines), verdicts
 
 
+def lost(row: dict) -> bool:
+    """Whether a run lost the track: diverged, or the study's own criterion (the fish's
+    ``lost_circle``)."""
+    return bool(row["diverged"] or row.get("lost_circle", False))
+
+
+def unknown_table(rows: list[dict], controller: str) -> str:
+    """The completely unknown starts: per draw, adaptive and non-adaptive against the
+    oracle, and the counts the paper's claim is judged by."""
+    oracle = find_run(rows, controller, "oracle")
+    runs = [r for r in rows if r["controller"] == controller and r["pattern"] == "unknown"]
+    if oracle is None or not runs:
+        return ""
+    o = oracle["rmse_position_m"]
+    seeds = sorted({r["seed"] for r in runs})
+    lines = ["| draw | initial parameter error (RMS, relative) | adaptive | / oracle | "
+             "non-adaptive | / oracle | final parameter error, adaptive |",
+             "|---|---|---|---|---|---|---|"]
+    a_all, n_all, within, better = [], [], 0, 0
+    for seed in seeds:
+        a = find_run(rows, controller, "adaptive", seed=seed, pattern="unknown")
+        n = find_run(rows, controller, "non-adaptive", seed=seed, pattern="unknown")
+        if a is None or n is None:
+            continue
+        ar, nr = a["rmse_position_m"], n["rmse_position_m"]
+        a_all.append(ar)
+        n_all.append(nr)
+        within += ar <= 2.0 * o
+        better += ar < nr
+        lines.append(
+            f"| {seed} | {fmt(a['initial_param_rel_error'])} | {fmt(ar)}"
+            f"{' (lost)' if lost(a) else ''} | {fmt(ratio(ar, o), 2)} | {fmt(nr)}"
+            f"{' (lost)' if lost(n) else ''} | {fmt(ratio(nr, o), 2)} | "
+            f"{fmt(a['final_param_rel_error'])} |"
+        )
+    factor = runs[0]["zeta"]
+    head = (
+        f"Each parameter drawn log-uniformly within a factor of {factor:g} of the truth "
+        f"(sign kept), {len(a_all)} draw{'s' if len(a_all) != 1 else ''}; the oracle's "
+        f"RMSE is {fmt(o)} m. Adaptive within "
+        f"2 x the oracle in {within} of {len(a_all)}, better than non-adaptive in {better} of "
+        f"{len(a_all)}; median RMSE adaptive {fmt(float(np.median(a_all)))} m, non-adaptive "
+        f"{fmt(float(np.median(n_all)))} m."
+    )
+    return head + "\n\n" + "\n".join(lines)
+
+
+def start_label(row: dict) -> str:
+    """Where a run started from, in words: ``mixed +50%, seed 3``, ``unknown, seed 0``."""
+    if row["pattern"] == "unknown":
+        return f"unknown (factor {row['zeta']:g}), seed {row['seed']}"
+    seed = "" if row["seed"] is None else f", seed {row['seed']}"
+    return f"{row['pattern']} {zeta_label(row['zeta'])}{seed}"
+
+
+def lost_table(rows: list[dict], controller: str) -> str:
+    """How many runs of each variant and kind of error lose the track
+    ([`lost`][asap.studies.report.lost]), and the runs where adaptive ends worse than its
+    non-adaptive twin (same start)."""
+    mine = [r for r in rows if r["controller"] == controller]
+    kinds = [k for k in ("uniform", "mixed", "unknown") if any(r["pattern"] == k for r in mine)]
+    lines = ["| variant | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
+    for variant in ("adaptive", "non-adaptive"):
+        cells = []
+        for kind in kinds:
+            runs = [r for r in mine if r["variant"] == variant and r["pattern"] == kind]
+            cells.append(f"{sum(lost(r) for r in runs)} of {len(runs)}")
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    oracle = find_run(rows, controller, "oracle")
+    if oracle is not None:
+        lines.append(f"| oracle | {'lost' if lost(oracle) else 'tracks'} |"
+                     + " |" * (len(kinds) - 1))
+    worse = []
+    for a in mine:
+        if a["variant"] != "adaptive":
+            continue
+        n = next((r for r in mine if r["variant"] == "non-adaptive"
+                  and r["pattern"] == a["pattern"] and r["seed"] == a["seed"]
+                  and math.isclose(r["zeta"], a["zeta"])), None)
+        if n is not None and a["rmse_position_m"] > n["rmse_position_m"]:
+            worse.append((a, n))
+    text = "\n".join(lines)
+    if worse:
+        text += (
+            f"\n\nAdaptive worse than non-adaptive from the same start in {len(worse)} runs "
+            "(the final parameter error is the RMS relative error over all parameters; an "
+            "estimate that ends further from the truth than it started is the usual reason):"
+            "\n\n| start | adaptive | non-adaptive | parameter error, start -> end |\n"
+            "|---|---|---|---|\n"
+            + "\n".join(
+                f"| {start_label(a)} | {fmt(a['rmse_position_m'])} | "
+                f"{fmt(n['rmse_position_m'])} | {fmt(a['initial_param_rel_error'])} -> "
+                f"{fmt(a['final_param_rel_error'])} |"
+                for a, n in worse
+            )
+        )
+    return text
+
+
 def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
     """The runs as a CSV table (columns: the union of the keys, in first-seen order)."""
     columns: list[str] = []

@@ -37,10 +37,12 @@ from asap.studies.figures import (
 from asap.studies.metrics import run_metrics
 from asap.studies.report import (
     expectation_check,
+    lost_table,
     rmse_table,
     starts_table,
     summary_markdown,
     switching_table,
+    unknown_table,
     write_csv,
 )
 from asap.studies.settings import StudyConfig
@@ -177,7 +179,7 @@ def run_study(
                     )
                     continue
                 rows.append(run_metrics(spec, config, case, result, order))
-                if case.seed is None or case.seed == 0:
+                if case.pattern != "unknown" and (case.seed is None or case.seed == 0):
                     key = (f"sac{order}", case.variant, round(case.zeta, 6), case.seed)
                     records[key] = result
             meta = record.results[0].meta
@@ -258,6 +260,10 @@ def run_study(
             f"### {c}: input switching (uniform errors)\n\n"
             f"{switching_table(rows, spec, config, c, half)}\n"
         )
+        unknown = unknown_table(rows, c)
+        if unknown:
+            sections.append(f"### {c}: completely unknown parameters\n\n{unknown}\n")
+        sections.append(f"### {c}: runs that lose the track\n\n{lost_table(rows, c)}\n")
         if start_rows:
             sections.append(
                 f"### {c}: the oracle from other initial states\n\n"

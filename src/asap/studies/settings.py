@@ -98,6 +98,12 @@ class CaseSettings:
     divergence_bound: float = 5.0
     """A run counts as diverged if its position error ever exceeds this (m), or it
     stopped on a non-finite value."""
+    unknown_seeds: int = 0
+    """Runs from completely unknown parameters: each ``theta_j(0) = theta*_j 10^u_j``,
+    ``u_j`` uniform in ``[-1, 1]`` (log-uniform within ``unknown_factor`` of the truth,
+    its sign kept), one draw per seed, adaptive and non-adaptive."""
+    unknown_factor: float = 10.0
+    """How far (a factor) the completely unknown parameters may start from the truth."""
 
 
 def _default_workers() -> int:
@@ -158,6 +164,16 @@ class StudyConfig:
             raise ValueError(f"zetas must exceed -1 (a parameter cannot flip sign): {c.zetas}")
         if not isinstance(c.seeds, int) or c.seeds < 0:
             raise ValueError(f"seeds must be a non-negative integer, got {c.seeds!r}")
+        if (not isinstance(c.unknown_seeds, int) or isinstance(c.unknown_seeds, bool)
+                or c.unknown_seeds < 0):
+            raise ValueError(
+                f"unknown_seeds must be a non-negative integer, got {c.unknown_seeds!r}"
+            )
+        if not (isinstance(c.unknown_factor, int | float) and math.isfinite(c.unknown_factor)
+                and c.unknown_factor > 1.0):
+            raise ValueError(
+                f"unknown_factor must be a number above 1, got {c.unknown_factor!r}"
+            )
         if not c.orders or any(o not in (1, 2) for o in c.orders):
             raise ValueError(f"orders must be a non-empty subset of (1, 2), got {c.orders}")
 
@@ -221,8 +237,9 @@ def study_config(
     overrides: dict[str, Any] | None = None,
 ) -> StudyConfig:
     """What every study's configuration shares: full or quick length and seeds (10 mixed
-    patterns by default), a settling time of at most half a run, the chunks of the
-    progress bar, then ``overrides`` (any setting, by field name)."""
+    patterns and 10 completely unknown starts by default, one of each when quick), a
+    settling time of at most half a run, the chunks of the progress bar, then
+    ``overrides`` (any setting, by field name)."""
     if seeds is None:
         seeds = quick_seeds if quick else 10
     if duration is None:
@@ -238,6 +255,7 @@ def study_config(
             seeds=int(seeds),
             settle_time=min(settle_time, 0.5 * float(duration)),
             orders=tuple(int(o) for o in orders),
+            unknown_seeds=1 if quick else 10,
         ),
         runner=RunnerSettings(chunks=8 if quick else 20, quick=bool(quick)),
     )

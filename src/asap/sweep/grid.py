@@ -152,6 +152,8 @@ def grid_runs(sweep: SweepConfig, ref: str, spec: StudySpec, config: StudyConfig
             continue
         if case.pattern == "mixed" and case.seed not in seeds:
             continue
+        if case.pattern == "unknown":  # a sweep's grid is zetas and seeds
+            continue
         keep.append(case)
     return [Run(run_id(spec.name, order, c), ref, order, c)
             for order in config.cases.orders for c in keep]
