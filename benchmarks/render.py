@@ -400,7 +400,7 @@ def nmpc_baseline() -> str:
         if not path.is_file():
             continue
         data = load(name)
-        machines.append((data["machine"], data["command"]))
+        machines.append((data["machine"], data["command"], data.get("machine_at_end", {})))
         for r in data["baseline"]["scenarios"]:
             n, s, b, lng = r["nmpc"], r["sac"], r["best_sac"], r.get("nmpc_equal_horizon")
             body.append([
@@ -422,7 +422,12 @@ def nmpc_baseline() -> str:
             "m0 reversals per 100 s: NMPC / paper / best", "best SAC", "step ms: NMPC / best",
             "speed-up", "NMPC at the best SAC's horizon: RMSE, step"]
     lines = [table(head, body), ""]
-    lines += [provenance(m, f"`{c}`") for m, c in machines]
+    for m, c, end in machines:
+        line = provenance(m, f"`{c}`")
+        at_end = end.get("load_average_1_5_15")
+        if at_end:  # a long run: the load it ended at says what it ran under
+            line = line[:-2] + f", {at_end[0]:.2f} at the end (5-min {at_end[1]:.2f}).*"
+        lines.append(line)
     return "\n".join(lines)
 
 
