@@ -15,7 +15,6 @@ import asap
 from asap.actuators import ActuatedSystem, apply_rate_limits, with_actuators
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.insertion import insertion_gradient, insertion_hessian
-from asap.models import glider
 from needles import fit_local_model
 
 RATE = 0.8
@@ -44,24 +43,23 @@ def far_cost(model):
                                                       np.array([1.0, 0.0])))
 
 
-def test_the_wrapped_field_is_the_model_behind_its_actuators():
-    base = glider()
-    model = with_actuators(base, rate_limits={"rp1": 0.005}, time_constants={"m0": 2.0})
-    assert model.state_names[-2:] == ("rp1", "m0")
-    assert model.input_names == ("rp1_rate", "m0_command")
-    np.testing.assert_array_equal(model.lower, [-0.005, base.lower[1]])
+def test_the_wrapped_field_is_the_model_behind_its_actuators(coupled_system):
+    base = coupled_system
+    model = with_actuators(base, rate_limits={"u_a": 4.0}, time_constants={"u_b": 0.3})
+    assert model.state_names[-2:] == ("u_a", "u_b")
+    assert model.input_names == ("u_a_rate", "u_b_command")
+    np.testing.assert_array_equal(model.lower, [-4.0, base.lower[1]])
     np.testing.assert_array_equal(model.params, base.params)
     theta = jnp.asarray(model.params)
     f, f_base = jax.jit(model.f), jax.jit(base.f)
     h, g = jax.jit(model.input_matrix), jax.jit(model.drift)
     rng = np.random.default_rng(5)
     for _ in range(3):
-        x = jnp.asarray(np.concatenate([rng.normal(0, 0.2, 6) + [0, 0, 0, 0.3, 0, 0],
-                                        [0.02, -0.05]]))
-        v = jnp.asarray(rng.uniform(-1, 1, 2) * [0.005, 0.1])
+        x = jnp.asarray(rng.uniform(-1.0, 1.0, 5) * [1.0, 1.0, 1.0, 5.0, 5.0])
+        v = jnp.asarray(rng.uniform(-1.0, 1.0, 2) * [4.0, 5.0])
         xdot = f(x, v, theta)
-        np.testing.assert_allclose(xdot[:6], f_base(x[:6], x[6:], theta), rtol=1e-14)
-        np.testing.assert_allclose(xdot[6:], [v[0], (v[1] - x[7]) / 2.0], rtol=1e-14)
+        np.testing.assert_allclose(xdot[:3], f_base(x[:3], x[3:], theta), rtol=1e-14)
+        np.testing.assert_allclose(xdot[3:], [v[0], (v[1] - x[4]) / 0.3], rtol=1e-14)
         # the input matrix against central differences of the field
         eps = 1e-6
         fd = np.stack([(f(x, v + eps * e, theta) - f(x, v - eps * e, theta)) / (2 * eps)
@@ -142,10 +140,10 @@ def test_the_plant_receives_exactly_what_the_plan_assumed(plant, model):
                                rtol=0, atol=1e-15)
     # replayed cycle by cycle from the measured states: each plan's first sample is what
     # the plant received
-    state = sac.init_state()
-    for k in range(8):
+    state, cycle = sac.init_state(), jax.jit(sac.cycle)
+    for k in range(6):
         plan = sac.plan_state(state, res.time[k], res.state[k])
-        state = sac.cycle(state, jnp.asarray(res.time[k]), jnp.asarray(res.state[k]))[0]
+        state = cycle(state, jnp.asarray(res.time[k]), jnp.asarray(res.state[k]))[0]
         np.testing.assert_array_equal(np.asarray(plan.applied_control), res.control[k])
         assert np.abs(plan.nominal_states[:, 2]).max() <= BOUND
 

@@ -34,16 +34,15 @@ def glider_case():
     return system, cost, x0, controls
 
 
-def actuated_case():
-    # the glider behind a rate-limited mass shifter and a lagging pump: the actuators'
-    # positions are states, read by the glider's rows
+def actuated_case(system, cost):
+    # behind a rate-limited and a lagging actuator: their positions are states, which
+    # the model reads where it read its inputs (and its input matrix depends on them)
     from asap.actuators import with_actuators
 
-    base, cost, x0, controls = glider_case()
-    system = with_actuators(base, rate_limits={"rp1": 0.005}, time_constants={"m0": 2.0})
+    wrapped = with_actuators(system, rate_limits={"u_a": 4.0}, time_constants={"u_b": 0.3})
     rng = np.random.default_rng(8)
-    rates = rng.uniform(-1.0, 1.0, (HORIZON_STEPS, 2)) * np.array([0.005, 0.1])
-    return system, system.lift_cost(cost), np.concatenate([x0, [0.01, 0.03]]), rates
+    rates = rng.uniform(-1.0, 1.0, (HORIZON_STEPS, 2)) * np.array([4.0, 3.0])
+    return wrapped, wrapped.lift_cost(cost), np.array([0.4, -0.3, 0.6, 0.5, -1.0]), rates
 
 
 def coupled_case(system, cost):
@@ -76,7 +75,7 @@ def case(request, coupled_system, coupled_cost):
     if request.param == "glider":
         return glider_case()
     if request.param == "actuated":
-        return actuated_case()
+        return actuated_case(coupled_system, coupled_cost)
     if request.param == "cart_pendulum":
         return unread_case()
     if request.param == "integrator":
