@@ -103,6 +103,7 @@ nav:
       - Sweeps: design/sweeps.md
       - The NMPC baseline: design/nmpc.md
       - Actuators in the model: design/actuators.md
+      - Estimation that does not make tracking worse: design/estimation.md
   - Development: develop.md
   - API reference:
       - Core: api/core.md

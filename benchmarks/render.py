@@ -201,6 +201,53 @@ def unknown_starts() -> str:
     return "\n".join(lines)
 
 
+def estimator_comparison() -> str:
+    """The paper's estimator against the scaled one, in both studies, by the targets of
+    adaptation that never makes tracking worse."""
+    body, machines = [], []
+    for name in ("glider", "fish"):
+        for label, folder in (("paper", name), ("scaled", f"{name}-scaled")):
+            if not (RESULTS / folder / "metrics.json").is_file():
+                continue
+            rows = [r for r in study_rows(folder) if r["controller"] == "sac2"]
+            oracle = find(rows, "oracle")["rmse_position_m"]
+            known = [r for r in rows if r["pattern"] in ("uniform", "mixed")]
+            adaptive = [r for r in known if r["variant"] == "adaptive"]
+            lost = sum(r["diverged"] or r.get("lost_circle", False) for r in adaptive)
+            cells = worse = 0
+            for zeta in zetas_of(rows):
+                a = find(rows, "adaptive", zeta, "uniform")["rmse_position_m"]
+                n = find(rows, "non-adaptive", zeta, "uniform")["rmse_position_m"]
+                am, nm = median(mixed(rows, "adaptive", zeta)), median(
+                    mixed(rows, "non-adaptive", zeta))
+                cells += 2
+                worse += (a > n) + (am is not None and nm is not None and am > nm)
+            half = [v for z in (0.5, -0.5) for v in mixed(rows, "adaptive", z)]
+            start = median(sorted(r["initial_param_rel_error"] for r in adaptive))
+            end = median(sorted(r["final_param_rel_error"] for r in adaptive))
+            unknown = [r for r in rows if r["pattern"] == "unknown"]
+            ua = [r for r in unknown if r["variant"] == "adaptive"]
+            un = {r["seed"]: r["rmse_position_m"] for r in unknown
+                  if r["variant"] == "non-adaptive"}
+            body.append([
+                name, label, f"{lost} of {len(adaptive)}", f"{cells - worse} of {cells}",
+                f"{sum(v <= 1.5 * oracle for v in half)} of {len(half)}",
+                f"{num(start)} -> {num(end)}",
+                f"{sum(r['rmse_position_m'] <= 2 * oracle for r in ua)} of {len(ua)}",
+                f"{sum(r['rmse_position_m'] < un[r['seed']] for r in ua)} of {len(ua)}",
+            ])
+            machines.append((load(f"{folder}/timing.json")["machine_at_start"], name, label))
+    head = ["study", "estimator", "adaptive runs lost", "adaptive ≤ non-adaptive "
+            "(uniform and mixed median, per zeta)", "mixed ±50 % within 1.5 × oracle",
+            "parameter error, median: start -> end", "unknown: within 2 × oracle",
+            "unknown: better than non-adaptive"]
+    lines = [table(head, body), ""]
+    lines += [provenance(m, f"`asap reproduce {n}" + ("`" if lb == "paper" else
+                                                     " --estimator scaled`"))
+              for m, n, lb in machines]
+    return "\n".join(lines)
+
+
 def cart_pendulum_table() -> str:
     data = load("cart-pendulum/metrics.json")
     body = []
@@ -440,6 +487,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
         "glider-rate-limited", "asap reproduce glider --rate-limits 0.005 0.02"),
     "nmpc-baseline": nmpc_baseline,
     "unknown-starts": unknown_starts,
+    "estimators": estimator_comparison,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,

@@ -28,6 +28,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         "orders": None if args.orders is None else tuple(args.orders),
         "rate_limits": args.rate_limits,
         "configuration": args.configuration,
+        "estimator": args.estimator,
     }
     refused = [name for name, value in given.items() if value is not None
                and name not in study.options]
@@ -130,6 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--configuration", default=None, choices=["paper", "actuator-aware"],
         help="glider: SAC's configuration (default: the paper's with instant actuators, "
         "actuator-aware with --rate-limits)",
+    )
+    rep.add_argument(
+        "--estimator", default=None, choices=["paper", "scaled"],
+        help="glider, fish: the estimator (default: the paper's RLS; scaled: in the "
+        "parameters relative to their initial estimates)",
     )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)

@@ -17,7 +17,7 @@ from study_outputs import assert_complete_outputs
 import asap
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.studies.cases import make_cases, sign_pattern, unknown_start
-from asap.studies.glider import ZETAS, glider_config, run_glider_study
+from asap.studies.glider import ZETAS, glider_config, glider_spec, run_glider_study
 from asap.studies.metrics import input_switching
 from asap.studies.settings import StudyConfig
 
@@ -267,3 +267,18 @@ def test_the_estimator_regresses_on_the_applied_control(small_loop):
         np.testing.assert_array_equal(a.controller.last_control, u)
         np.testing.assert_array_equal(adaptive.last_control(a), u)
         assert bool(a.adapt) is adapt
+
+
+def test_the_named_estimators_are_the_studies_settings():
+    from asap.studies.controllers import study_estimator
+    from asap.studies.settings import estimator_settings
+
+    assert estimator_settings("paper") == {}
+    scaled = glider_config(**estimator_settings("scaled"))
+    assert scaled.estimator.scaling == "initial" and scaled.estimator.p0 == 1e10
+    assert scaled.estimator.filter_hold == "foh"
+    est = study_estimator(glider_spec(), scaled)
+    assert est.scaled and est.scale == "initial" and est.hold == "foh"
+    assert not study_estimator(glider_spec(), glider_config()).scaled
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        estimator_settings("magic")

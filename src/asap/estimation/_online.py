@@ -20,6 +20,9 @@ from asap.estimation._filters import FilterState, RegressionFilter
 from asap.estimation._parameterisation import LinearParameterisation
 from asap.estimation._rls import ContinuousRLS, DiscreteRLS, RLSState
 
+SCALES = ("none", "initial")
+"""The named choices of ``OnlineEstimator.scale`` (a vector of scales is the third)."""
+
 
 def _smallest_eigenvalue(s: jax.Array) -> jax.Array:
     """Smallest eigenvalue of a symmetric matrix; closed form for the common 1x1 and 2x2."""
@@ -29,6 +32,12 @@ def _smallest_eigenvalue(s: jax.Array) -> jax.Array:
         half_trace = 0.5 * (s[0, 0] + s[1, 1])
         return half_trace - jnp.hypot(0.5 * (s[0, 0] - s[1, 1]), s[0, 1])
     return jnp.linalg.eigvalsh(s)[0]
+
+
+def _sqrtm(p: np.ndarray) -> np.ndarray:
+    """Symmetric square root of a symmetric positive semidefinite matrix."""
+    w, v = np.linalg.eigh(p)
+    return (v * np.sqrt(np.maximum(w, 0.0))) @ v.T
 
 
 class OnlineState(NamedTuple):
@@ -48,7 +57,8 @@ class OnlineState(NamedTuple):
         The regression filters.
     information:
         ``(G, p, p)``: per group, the exponentially weighted mean of
-        ``phi_f phi_f^T / m`` (zero in the padding).
+        ``phi_f phi_f^T / m`` (zero in the padding), in the estimator's coordinates: with a
+        ``scale``, of the scaled regressors ``s * phi_f`` and their normalising signal.
     base:
         The full parameter vector given to ``init``: the known parameters' values (used
         in ``kappa``) and the initial guesses of the unknown ones.
@@ -105,6 +115,17 @@ class OnlineEstimator:
         a weighted mean over about the last ``T`` seconds. Its smallest eigenvalue,
         ``excitation``, is the persistent-excitation level of each group: near 0, some
         parameter combination is not being identified.
+    scale:
+        The units the RLS runs in. ``"none"`` (default): the parameters' own units, the
+        paper's estimator. ``"initial"``: the scaled parameters ``eta_i = theta_i / s_i``
+        with ``s_i = |theta0_i|`` from the initial estimate given to ``init`` (1 where it
+        is 0); or a vector of ``n_unknown`` positive scales ``s`` in the order of
+        ``theta_U``. The RLS then sees the regressors ``s_i phi_i`` (the normaliser
+        too), ``P(0)`` is ``rls.p0`` in ``eta`` units (``p0 = 100`` is a prior standard
+        deviation of 10 times the initial guess), and the bounds, eigenvalue bounds
+        and ``reset_trace`` act on ``eta``. The estimate and ``P`` in the state stay in
+        the parameters' units. With ``"initial"`` the estimates do not depend on the
+        units the parameters are expressed in (see the theory notes).
 
     Notes
     -----
@@ -134,6 +155,7 @@ class OnlineEstimator:
     pole: float = 1.0
     hold: str = "foh"
     excitation_window: float = 10.0
+    scale: str | np.ndarray = "none"
 
     def __post_init__(self) -> None:
         lp = self.parameterisation
@@ -152,6 +174,15 @@ class OnlineEstimator:
         object.__setattr__(
             self, "excitation_window", as_positive("excitation_window", self.excitation_window)
         )
+        scale = self.scale
+        if isinstance(scale, str):
+            if scale not in SCALES:
+                raise ValueError(f"scale must be one of {SCALES} or a vector, got {scale!r}")
+        else:
+            scale = as_vector("scale", scale, lp.n_unknown)
+            if not np.all(np.isfinite(scale) & (scale > 0)):
+                raise ValueError(f"scale must be finite and positive, got {scale}")
+            object.__setattr__(self, "scale", scale)
         # validates pole and hold
         object.__setattr__(self, "_filter", RegressionFilter(lp, self.ts, self.pole, self.hold))
         object.__setattr__(
@@ -215,9 +246,13 @@ class OnlineEstimator:
                 raise ValueError(f"theta0 {np.asarray(theta_u)} lies outside the bounds")
         n_groups, width = self._active.shape
         q = self._group_rows.shape[1]
+        p_init = jnp.asarray(self._group_p0)
+        if self.scaled:
+            sg = self._group_scales(base)
+            p_init = p_init * sg[:, :, None] * sg[:, None, :]
         rls = RLSState(
             theta=theta_groups,
-            P=jnp.asarray(self._group_p0),
+            P=p_init,
             eps=jnp.zeros((n_groups, q)),
             skipped=jnp.zeros(n_groups, dtype=bool),
             count=jnp.zeros(n_groups, dtype=jnp.int64),
@@ -249,13 +284,23 @@ class OnlineEstimator:
         zg, phig = self._group_samples(z, phi_f)  # (G, q), (G, q, p)
         zg = jnp.where(valid, zg, 0.0)
         phig = jnp.where(valid, phig, 0.0)
-        m = self._normalising_signals(phig)  # (G, q)
         lower, upper = self._group_bounds
+        lower, upper = jnp.asarray(lower), jnp.asarray(upper)
         old = state.rls
+        theta_old, P_old = old.theta, old.P
+        if self.scaled:
+            # the RLS runs on eta = theta / s, whose regressor is s * phi
+            sg = self._group_scales(state.base)  # (G, p)
+            outer_s = sg[:, :, None] * sg[:, None, :]
+            phig = phig * sg[:, None, :]
+            theta_old, P_old = theta_old / sg, P_old / outer_s
+            lower, upper = lower / sg, upper / sg
+        m = self._normalising_signals(phig)  # (G, q)
         theta, P, eps_g, ok, reset = jax.vmap(self.rls.update_arrays)(
-            old.theta, old.P, zg, phig, m, jnp.asarray(self._group_p0), jnp.asarray(lower),
-            jnp.asarray(upper), active,
+            theta_old, P_old, zg, phig, m, jnp.asarray(self._group_p0), lower, upper, active,
         )
+        if self.scaled:
+            theta, P = theta * sg, P * outer_s
         # the priming sample and rejected ones leave the estimator untouched
         bad = valid & ~ok
         ok = valid & ok
@@ -303,6 +348,27 @@ class OnlineEstimator:
             phis.append(jnp.pad(block, ((0, 0), (0, width - len(g.params)))))
         return jnp.stack(zs), jnp.stack(phis)
 
+    @property
+    def scaled(self) -> bool:
+        """Whether the RLS runs in scaled parameters (``scale`` other than ``"none"``)."""
+        return not (isinstance(self.scale, str) and self.scale == "none")
+
+    def scales(self, base: jax.Array) -> jax.Array:
+        """The scales ``s`` of ``theta_U`` ``(n_unknown,)`` for the full vector ``base``
+        given to ``init`` (``state.base``): ones when unscaled."""
+        lp = self.parameterisation
+        if not self.scaled:
+            return jnp.ones(lp.n_unknown)
+        if isinstance(self.scale, str):  # "initial"
+            a = jnp.abs(lp.unknown_params(base))
+            return jnp.where(a > 0.0, a, 1.0)
+        return jnp.asarray(self.scale, dtype=jnp.float64)
+
+    def _group_scales(self, base: jax.Array) -> jax.Array:
+        """Each group's scales ``(G, p)``, 1 in the padding."""
+        s = self.scales(base)
+        return jnp.where(jnp.asarray(self._active), s[jnp.asarray(self._group_params)], 1.0)
+
     def _normalising_signals(self, phig: jax.Array) -> jax.Array:
         """``m`` of each group's observations ``(G, q)``, on the unpadded regressors."""
         norm = self.rls.normaliser
@@ -344,6 +410,53 @@ class OnlineEstimator:
         lift = jnp.trace(info, axis1=1, axis2=2) + 1.0
         padded = info + jax.vmap(jnp.diag)(jnp.where(active, 0.0, lift[:, None]))
         return jnp.linalg.eigvalsh(padded)[:, 0]
+
+    def _window_information(self, state: OnlineState) -> jax.Array:
+        """``p0``-weighted information of the window, ``(..., G, p, p)``:
+        ``p0^(1/2) N S p0^(1/2)`` with ``N = 1 / (1 - w)`` the window's effective number of
+        samples, in the estimator's coordinates (zero in the padding)."""
+        w = float(np.exp(-self.ts / self.excitation_window))
+        root = np.stack([_sqrtm(p) for p in self._group_p0])  # (G, p, p); padding: 1
+        root = np.where(self._active[:, :, None] & self._active[:, None, :], root, 0.0)
+        info = state.information / (1.0 - w)
+        return jnp.einsum("gij,...gjk,gkl->...gil", root, info, root)
+
+    def excitation_ratio(self, state: OnlineState) -> jax.Array:
+        """How well the window's data pin down each group's worst direction, ``(..., G)``.
+
+        With ``F`` the information of the last ``excitation_window`` seconds (the
+        weighted mean ``information`` times the window's effective number of samples
+        ``1 / (1 - w)``) and ``P0`` the group's ``P(0)``, the smallest eigenvalue ``mu``
+        of ``P0^(1/2) F P0^(1/2)`` gives ``mu / (1 + mu)`` in ``[0, 1)``: the fraction of
+        the prior variance that these data alone would remove in the direction they
+        inform least. 0: a direction the data do not see; near 1: every direction is
+        informed far beyond the prior. With ``scale="initial"`` it does not depend on the
+        parameters' units (``excitation`` only does through ``scale`` too, but has no
+        natural level). Weights are the discrete RLS's ``1 / m``.
+        """
+        a = self._window_information(state)
+        lead = a.shape[:-3]
+        flat = a.reshape((-1,) + a.shape[-3:])
+        mu = jax.vmap(self._smallest_eigenvalues)(flat).reshape(lead + (a.shape[-3],))
+        mu = jnp.maximum(mu, 0.0)
+        return mu / (1.0 + mu)
+
+    def parameter_excitation(self, state: OnlineState) -> jax.Array:
+        """Per group and parameter, the fraction of the prior variance that the window's
+        data remove, ``(..., G, p)`` (NaN in the padding):
+        ``1 - [(I + P0^(1/2) F P0^(1/2))^-1]_ii`` in ``[0, 1)``, with ``F`` and ``P0`` as in
+        [`excitation_ratio`][asap.estimation._online.OnlineEstimator.excitation_ratio].
+
+        0 for a parameter whose regressor the window never saw (whatever the others do);
+        near 1 for one the data determine. Invariant to the parameters' units with
+        ``scale="initial"``.
+        """
+        a = self._window_information(state)
+        width = self._active.shape[1]
+        eye = jnp.eye(width)
+        posterior = jnp.linalg.inv(eye + a)
+        r = 1.0 - jnp.diagonal(posterior, axis1=-2, axis2=-1)
+        return jnp.where(jnp.asarray(self._active), jnp.clip(r, 0.0, 1.0), jnp.nan)
 
     def estimate(self, state: OnlineState) -> jax.Array:
         """The full parameter vector: ``state.base`` with the combined estimates."""

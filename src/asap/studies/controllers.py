@@ -40,7 +40,7 @@ def default_estimator(model: System, config: StudyConfig) -> OnlineEstimator:
     rls = DiscreteRLS(lp.n_unknown, p0=config.estimator.p0)
     return OnlineEstimator(
         lp, rls, ts=config.controller.ts, pole=config.estimator.filter_pole,
-        hold=config.estimator.filter_hold,
+        hold=config.estimator.filter_hold, scale=config.estimator.scaling,
     )
 
 

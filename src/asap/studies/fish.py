@@ -51,6 +51,7 @@ from asap.studies.settings import (
     EstimatorSettings,
     PlantSettings,
     StudyConfig,
+    estimator_settings,
     study_config,
 )
 from asap.studies.spec import StudySpec
@@ -232,12 +233,13 @@ def fish_plant(params=None, omega_a: float = OMEGA_A, *,
 
 
 def fish_estimator(config: StudyConfig) -> OnlineEstimator:
-    """One discrete RLS (15)-(17) per velocity equation (36)-(38), ``P(0) = p0 I``."""
+    """One discrete RLS (15)-(17) per velocity equation (36)-(38), ``P(0) = p0 I`` (in the
+    parameters' units, or relative to the initial estimate with ``scaling="initial"``)."""
     lp = LinearParameterisation(fish_model(), rows=("v1", "v2", "omega"))
     rls = DiscreteRLS(lp.n_unknown, p0=config.estimator.p0)
     return OnlineEstimator(
         lp, rls, ts=config.controller.ts, pole=config.estimator.filter_pole,
-        hold=config.estimator.filter_hold,
+        hold=config.estimator.filter_hold, scale=config.estimator.scaling,
     )
 
 
@@ -552,6 +554,7 @@ def run_fish_study(
     oracle_starts: bool = True,
     save_runs: bool = True,
     cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
+    estimator: str = "paper",
     **overrides: Any,
 ) -> dict[str, Any]:
     """Run the fish study (Fig. 5 and 6) and write its results into ``out_dir``.
@@ -582,6 +585,9 @@ def run_fish_study(
         batch).
     save_runs:
         Also save the uniform-error and oracle runs as ``.npz``.
+    estimator:
+        The named estimator configuration
+        ([`ESTIMATORS`][asap.studies.settings.ESTIMATORS]): ``"paper"`` or ``"scaled"``.
     cache_dir:
         Folder of JAX's persistent compilation cache; ``None`` compiles afresh.
     **overrides:
@@ -594,7 +600,8 @@ def run_fish_study(
         ``verdicts``, ``timing``, ``config``, ``files`` and ``markdown`` (the summary).
     """
     config = fish_config(
-        quick=quick, seeds=seeds, orders=orders, duration=duration, zetas=zetas, **overrides
+        quick=quick, seeds=seeds, orders=orders, duration=duration, zetas=zetas,
+        **{**estimator_settings(estimator), **overrides},
     )
     command = ["asap", "reproduce", "fish", "--out", str(out_dir)]
     if quick:
@@ -603,6 +610,8 @@ def run_fish_study(
         command += ["--seeds", str(seeds)]
     if tuple(orders) != (2,):
         command += ["--orders", *map(str, orders)]
+    if estimator != "paper":
+        command += ["--estimator", estimator]
     return run_study(
         fish_spec(oracle_starts=oracle_starts), config, out_dir, progress=progress,
         command=shlex.join(command), save_runs=save_runs, cache_dir=cache_dir,

@@ -35,6 +35,7 @@ from asap.studies.settings import (
     EstimatorSettings,
     PlantSettings,
     StudyConfig,
+    estimator_settings,
     study_config,
 )
 from asap.studies.spec import StudySpec
@@ -369,6 +370,7 @@ def run_glider_study(
     configuration: str | None = None,
     save_runs: bool = True,
     cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
+    estimator: str = "paper",
     **overrides: Any,
 ) -> dict[str, Any]:
     """Run the glider study and write its results into ``out_dir``.
@@ -401,6 +403,9 @@ def run_glider_study(
         instant actuators and the actuator-aware one with ``rate_limits``.
     save_runs:
         Also save the uniform-error and oracle runs as ``.npz``.
+    estimator:
+        The named estimator configuration
+        ([`ESTIMATORS`][asap.studies.settings.ESTIMATORS]): ``"paper"`` or ``"scaled"``.
     cache_dir:
         Folder of JAX's persistent compilation cache (a second run then compiles in
         seconds); ``None`` compiles afresh. Ignored when a cache is already configured.
@@ -413,6 +418,7 @@ def run_glider_study(
         ``runs`` (the rows of ``metrics.json``), ``facts``, ``verdicts``, ``timing``,
         ``config``, ``files`` and ``markdown`` (the summary).
     """
+    overrides = {**estimator_settings(estimator), **overrides}
     config = glider_config(
         quick=quick, seeds=seeds, orders=orders, rate_limits=rate_limits, duration=duration,
         zetas=zetas, configuration=configuration, **overrides,
@@ -428,6 +434,8 @@ def run_glider_study(
         command += ["--rate-limits", *map(str, rate_limits)]
     if configuration is not None:
         command += ["--configuration", configuration]
+    if estimator != "paper":
+        command += ["--estimator", estimator]
     return run_study(
         glider_spec(), config, out_dir, progress=progress, command=shlex.join(command),
         save_runs=save_runs, cache_dir=cache_dir,

@@ -38,7 +38,7 @@ class Study:
     returns its summary (with ``markdown``, the text of ``summary.md``)."""
     options: tuple[str, ...]
     """The options ``run`` takes beyond ``progress``: a subset of ``quick``, ``seeds``,
-    ``orders``, ``rate_limits`` and ``configuration``."""
+    ``orders``, ``rate_limits``, ``configuration`` and ``estimator``."""
     config: Callable[..., StudyConfig] | None = None
     """The configuration factory of a parameter-error study (``None`` otherwise)."""
     spec: Callable[[], StudySpec] | None = None
@@ -68,7 +68,7 @@ STUDIES: dict[str, Study] = {
             "glider",
             "the gliding robotic fish, the paper's Figs. 3 and 4",
             glider.run_glider_study,
-            options=("quick", "seeds", "orders", "rate_limits", "configuration"),
+            options=("quick", "seeds", "orders", "rate_limits", "configuration", "estimator"),
             config=glider.glider_config,
             spec=glider.glider_spec,
         ),
@@ -76,7 +76,7 @@ STUDIES: dict[str, Study] = {
             "fish",
             "the tail-actuated robotic fish, the paper's Figs. 5 and 6",
             fish.run_fish_study,
-            options=("quick", "seeds", "orders"),
+            options=("quick", "seeds", "orders", "estimator"),
             config=fish.fish_config,
             spec=fish.fish_spec,
         ),

@@ -65,6 +65,11 @@ class EstimatorSettings:
     """The pole ``a`` of the regression filters ``s/(s+a)`` and ``1/(s+a)`` (rad/s)."""
     filter_hold: str = "zoh"
     """How the sampled signals are held between samples in the filters."""
+    scaling: str = "none"
+    """The units the RLS runs in (``OnlineEstimator.scale``): ``"none"``, the parameters'
+    own (the paper's estimator); ``"initial"``, each parameter over the magnitude of its
+    initial estimate, so that ``p0`` is a relative prior variance and the result does not
+    depend on the parameters' units."""
 
 
 @dataclass(frozen=True)
@@ -217,6 +222,24 @@ class StudyConfig:
             ]
         out["runner"]["compiler_options"] = dict(self.runner.compiler_options)
         return out
+
+
+ESTIMATORS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "scaled": {"scaling": "initial", "p0": 1e10, "filter_hold": "foh"},
+}
+"""The studies' named estimator configurations, as settings: ``"paper"``, the paper's RLS
+in the parameters' own units (each study's ``p0``, zero-order hold); ``"scaled"``, the RLS
+in the parameters relative to their initial estimates (unit-free, ``p0 = 1e10`` a
+relative prior variance), with first-order-hold filters."""
+
+
+def estimator_settings(name: str) -> dict[str, Any]:
+    """The settings of the named estimator configuration ``name`` (see
+    [`ESTIMATORS`][asap.studies.settings.ESTIMATORS])."""
+    if name not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {sorted(ESTIMATORS)}, got {name!r}")
+    return dict(ESTIMATORS[name])
 
 
 def study_config(
