@@ -48,6 +48,7 @@ class AdaptiveCycleInfo(NamedTuple):
     theta: jax.Array  # (p,) the estimate used in this cycle
     prediction_error: jax.Array  # (rows,) a priori regression error eps, NaN if no update
     excitation: jax.Array  # (groups,) smallest eigenvalue of the windowed information
+    excitation_ratio: jax.Array  # (groups,) unit-free: prior variance the window removes
     estimation_skipped: jax.Array  # the sample was rejected as non-finite
     covariance_resets: jax.Array  # (groups,) times P was reset to P0 so far (RLSState.resets)
 
@@ -128,6 +129,7 @@ class AdaptiveSAC(RealtimeMixin):
             theta=theta,
             prediction_error=est.eps,
             excitation=self.estimator.excitation(est),
+            excitation_ratio=self.estimator.excitation_ratio(est),
             estimation_skipped=est.skipped,
             covariance_resets=est.rls.resets,
         )

@@ -81,6 +81,11 @@ def test_quick_metrics_are_well_formed(quick_study):
     assert [r["zeta"] for r in rows if r["pattern"] == "unknown"] == [10.0, 10.0]
     assert "completely unknown parameters" in summary["markdown"]
     assert "runs that lose the track" in summary["markdown"]
+    assert "the estimates over time" in summary["markdown"]
+    for r in rows:
+        assert r["param_rel_error_at_10s"] >= 0 and "param_rel_error_at_100s" not in r
+        ratios = [r[f"excitation_ratio_group{g}"] for g in range(3)]
+        assert all(0.0 <= v < 1.0 for v in ratios), ratios
     assert {r["seed"] for r in rows if r["variant"] != "oracle"} == {None, 0}
     # the non-adaptive controller never moves its parameters
     for r in rows:

@@ -129,6 +129,33 @@ def run_metrics(
         f"final_rel_error_{name}": float(e)
         for name, e in zip(spec.plant.param_names, rel, strict=True)
     })
+    row.update(estimation_course(result, theta_star))
     if spec.extra_metrics is not None:
         row.update(spec.extra_metrics(result))
     return row
+
+
+ERROR_CHECKPOINTS = (10.0, 30.0, 100.0)
+"""The times (s) at which a run's parameter error is recorded, where the run lasts."""
+
+
+def estimation_course(result: SimulationResult, theta_star: np.ndarray) -> dict[str, Any]:
+    """How the estimate went: the RMS relative parameter error at
+    [`ERROR_CHECKPOINTS`][asap.studies.metrics.ERROR_CHECKPOINTS] (``param_rel_error_at_10s``,
+    ...), and per estimator group the median over the run of the unit-free excitation
+    (``excitation_ratio_group0``, ...: the fraction of its prior variance that the last
+    window's data remove from its least informed direction, in ``[0, 1)``)."""
+    theta = np.asarray(result.info["theta"])
+    rel = (theta - theta_star) / np.abs(theta_star)
+    rms = np.sqrt(np.mean(rel**2, axis=1))
+    times = np.asarray(result.time[:-1])
+    out: dict[str, Any] = {}
+    for at in ERROR_CHECKPOINTS:
+        if times[-1] >= at:
+            out[f"param_rel_error_at_{at:g}s"] = float(rms[int(np.searchsorted(times, at))])
+    ratio = result.info.get("excitation_ratio")
+    if ratio is not None:
+        ratio = np.asarray(ratio)
+        for g in range(ratio.shape[1]):
+            out[f"excitation_ratio_group{g}"] = float(np.nanmedian(ratio[:, g]))
+    return out

@@ -261,6 +261,44 @@ def unknown_table(rows: list[dict], controller: str) -> str:
     return head + "\n\n" + "\n".join(lines)
 
 
+def estimation_table(rows: list[dict], controller: str) -> str:
+    """The adaptive runs' estimates over time: the RMS relative parameter error at the
+    start, at the checkpoints and at the end, and each group's median excitation ratio,
+    for the uniform errors and, in medians, the mixed and unknown starts."""
+    mine = [r for r in rows if r["controller"] == controller and r["variant"] == "adaptive"]
+    if not mine:
+        return ""
+    at = [k for k in mine[0] if k.startswith("param_rel_error_at_")]
+    groups = sorted(k for k in mine[0] if k.startswith("excitation_ratio_group"))
+    head = (["runs", "start"] + [k[len("param_rel_error_at_"):] for k in at] + ["end"]
+            + [f"excitation, group {k[len('excitation_ratio_group'):]}" for k in groups])
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---|" * (len(head) - 1)]
+
+    def line(label, runs):
+        def med(key):
+            values = [r[key] for r in runs if r.get(key) is not None]
+            return fmt(float(np.median(values))) if values else "n/a"
+
+        cells = [med("initial_param_rel_error")] + [med(k) for k in at]
+        cells += [med("final_param_rel_error")] + [med(k) for k in groups]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+    for r in mine:
+        if r["pattern"] == "uniform":
+            line(f"uniform {zeta_label(r['zeta'])}", [r])
+    for kind in ("mixed", "unknown"):
+        runs = [r for r in mine if r["pattern"] == kind]
+        if runs:
+            line(f"{kind}, median of {len(runs)}", runs)
+    return (
+        "RMS relative parameter error of the adaptive runs over time, and the median over "
+        "each run of each estimator group's excitation (the fraction of the prior variance "
+        "that the last window's data remove from the group's least informed direction: "
+        "near 0, some combination of its parameters is not being learnt):\n\n"
+        + "\n".join(lines)
+    )
+
+
 def start_label(row: dict) -> str:
     """Where a run started from, in words: ``mixed +50%, seed 3``, ``unknown, seed 0``."""
     if row["pattern"] == "unknown":

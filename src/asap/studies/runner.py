@@ -36,6 +36,7 @@ from asap.studies.figures import (
 )
 from asap.studies.metrics import run_metrics
 from asap.studies.report import (
+    estimation_table,
     expectation_check,
     lost_table,
     rmse_table,
@@ -264,6 +265,9 @@ def run_study(
         if unknown:
             sections.append(f"### {c}: completely unknown parameters\n\n{unknown}\n")
         sections.append(f"### {c}: runs that lose the track\n\n{lost_table(rows, c)}\n")
+        course = estimation_table(rows, c)
+        if course:
+            sections.append(f"### {c}: the estimates over time\n\n{course}\n")
         if start_rows:
             sections.append(
                 f"### {c}: the oracle from other initial states\n\n"
