@@ -1,13 +1,15 @@
-"""Actuators between a controller's command and the plant: slew-rate limits.
+"""Slow actuators: rate limits, and actuators as states of a model.
 
-A real actuator (a glider's pump and moving mass) cannot follow a command at once. The
-plant-side model here moves the actuator toward the command by at most ``rate * ts`` per
-sample ([`apply_rate_limits`][asap.actuators.apply_rate_limits]);
-[`asap.simulate`][asap.simulation.closed_loop.simulate] applies it with
-``rate_limits=`` and tells the controller where the actuator really is
-([`asap.SAC.with_applied_control`][asap.controller.SAC.with_applied_control]), which is what an
-estimator must regress on. An input map of the controller itself (what the plant can realise of a
-command at all) is [`asap.SAC`][asap.controller.SAC]'s ``input_map``.
+A real actuator (a glider's pump and moving mass) cannot follow a command at once.
+[`with_actuators`][asap.actuators.with_actuators] puts rate-limited or lagging actuators
+into a model ([`ActuatedSystem`][asap.actuators.ActuatedSystem]): their positions become
+states and the controller commands their rates, so that SAC plans what they can do and no
+plan leaves their bounds. [`asap.simulate`][asap.simulation.closed_loop.simulate] flies a
+plant behind the same actuators, for a controller with them in its model or, with
+``rate_limits=``, for one that commands positions; the end point of a sample's ramp is
+[`apply_rate_limits`][asap.actuators.apply_rate_limits]' (which a discrete-time plant's
+input follows as a jump). An input map of the controller itself (what the plant can
+realise of a command at all) is [`asap.SAC`][asap.controller.SAC]'s ``input_map``.
 """
 
 from __future__ import annotations
