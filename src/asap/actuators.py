@@ -14,8 +14,8 @@ realise of a command at all) is [`asap.SAC`][asap.controller.SAC]'s ``input_map`
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -33,30 +33,7 @@ def as_rate_limits(rate_limits, system: System) -> np.ndarray | None:
     """
     if rate_limits is None:
         return None
-    if isinstance(rate_limits, Mapping):
-        unknown = set(rate_limits) - set(system.input_names)
-        if unknown:
-            raise ValueError(
-                f"rate_limits names unknown inputs {sorted(unknown)}; the inputs are "
-                f"{system.input_names}"
-            )
-        rates = np.array(
-            [float(rate_limits.get(name, np.inf)) for name in system.input_names]
-        )
-    else:
-        try:
-            rates = np.asarray(rate_limits, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"rate_limits must be numbers, got {rate_limits!r}") from exc
-        if rates.ndim > 1 or (rates.ndim == 1 and rates.shape[0] != system.n_inputs):
-            raise ValueError(
-                f"rate_limits must hold one rate per input {list(system.input_names)} (or "
-                f"one number for all), got {rates.tolist()}"
-            )
-        rates = np.broadcast_to(rates, (system.n_inputs,)).copy()
-    if np.any(np.isnan(rates)) or np.any(rates <= 0.0):
-        raise ValueError(f"rate_limits must be positive (inf for unlimited), got {rates}")
-    return rates
+    return per_input("rate_limits", rate_limits, system, "rate", "inf for unlimited")
 
 
 def apply_rate_limits(u_actuator: jax.Array, u_command: jax.Array, step: jax.Array) -> jax.Array:
@@ -72,12 +49,12 @@ def apply_rate_limits(u_actuator: jax.Array, u_command: jax.Array, step: jax.Arr
 # Actuators in the model: each slow input's position becomes a state
 
 
-ActuatorKind = Literal["instant", "rate", "lag"]
-
-
-def per_input(name: str, values, system: System) -> np.ndarray:
+def per_input(name: str, values, system, unit: str = "value",
+              none: str = "inf where none") -> np.ndarray:
     """``values`` (``None``, one number for all inputs, one per input, or a mapping by
-    input name) as an ``(m,)`` array, ``inf`` where not given; checked positive."""
+    input name) as an ``(m,)`` array, ``inf`` where not given; checked positive. ``unit``
+    names one value in the messages (``"rate"``), ``none`` what ``inf`` means. ``system``
+    needs only ``input_names`` and ``n_inputs``."""
     if values is None:
         return np.full(system.n_inputs, np.inf)
     if isinstance(values, Mapping):
@@ -95,12 +72,12 @@ def per_input(name: str, values, system: System) -> np.ndarray:
             raise TypeError(f"{name} must be numbers, got {values!r}") from exc
         if out.ndim > 1 or (out.ndim == 1 and out.shape[0] != system.n_inputs):
             raise ValueError(
-                f"{name} must hold one value per input {list(system.input_names)} (or one "
+                f"{name} must hold one {unit} per input {list(system.input_names)} (or one "
                 f"number for all), got {out.tolist()}"
             )
         out = np.broadcast_to(out, (system.n_inputs,)).copy()
     if np.any(np.isnan(out)) or np.any(out <= 0.0):
-        raise ValueError(f"{name} must be positive (inf where none), got {out.tolist()}")
+        raise ValueError(f"{name} must be positive ({none}), got {out.tolist()}")
     return out
 
 
@@ -149,6 +126,16 @@ class ActuatedSystem(System):
         """Indices (in ``base``'s inputs) of the inputs whose position is a state."""
         return tuple(j for j, k in enumerate(self.kinds) if k != "instant")
 
+    @functools.cached_property
+    def _slow_index(self) -> np.ndarray:
+        """``slow_inputs`` as an index array."""
+        return np.array(self.slow_inputs, dtype=int)
+
+    @functools.cached_property
+    def _slow_is_rate(self) -> np.ndarray:
+        """Per slow input, whether it is rate-limited (else a lag)."""
+        return np.array([self.kinds[j] == "rate" for j in self.slow_inputs], dtype=bool)
+
     @property
     def n_base_states(self) -> int:
         return self.base.n_states
@@ -162,16 +149,16 @@ class ActuatedSystem(System):
         """The input the model receives: the actuators' positions for slow inputs,
         ``v`` itself for instant ones."""
         _, a = self.split(x)
-        slow = np.array(self.slow_inputs, dtype=int)
+        slow = self._slow_index
         return jnp.asarray(v).at[slow].set(a) if slow.size else jnp.asarray(v)
 
     def _rate_window(self, a: jax.Array, hold) -> tuple[jax.Array, jax.Array]:
         """The rates of the slow inputs that keep each position in its bounds for
         ``hold`` seconds, intersected with the rate limits: ``(low, high)`` over the
         slow inputs (lags: their command bounds)."""
-        slow = np.array(self.slow_inputs, dtype=int)
+        slow = self._slow_index
         lo, hi = self.base.lower[slow], self.base.upper[slow]
-        is_rate = np.array([self.kinds[j] == "rate" for j in slow])
+        is_rate = self._slow_is_rate
         rate = np.where(is_rate, self.rates[slow], np.inf)
         reach_lo = jnp.where(jnp.isfinite(lo), (lo - a) / hold, -jnp.inf)
         reach_hi = jnp.where(jnp.isfinite(hi), (hi - a) / hold, jnp.inf)
@@ -185,7 +172,7 @@ class ActuatedSystem(System):
         position to a bound within ``hold`` (a position already at a bound may only
         leave it)."""
         u = self.saturate(u)
-        slow = np.array(self.slow_inputs, dtype=int)
+        slow = self._slow_index
         if not slow.size:
             return u
         _, a = self.split(x)
@@ -200,12 +187,12 @@ class ActuatedSystem(System):
         so that the actuators' positions stay in their bounds to the end of the sample
         it belongs to (``samples_per_step`` prediction steps of ``dt`` per sample), the
         positions advanced exactly (a held rate moves a position linearly)."""
-        slow = np.array(self.slow_inputs, dtype=int)
+        slow = self._slow_index
         if not slow.size:
             return jax.vmap(self.saturate)(controls)
         _, a0 = self.split(x0)
         sps = int(samples_per_step)
-        is_rate = np.array([self.kinds[j] == "rate" for j in slow])
+        is_rate = self._slow_is_rate
         tc = self.time_constants[slow]
 
         def body(a, kv):
@@ -227,10 +214,10 @@ class ActuatedSystem(System):
         command as fast as allowed, arriving within the sample if it can; a lag's
         command is the command; an instant input passes."""
         _, a = self.split(x)
-        slow = np.array(self.slow_inputs, dtype=int)
+        slow = self._slow_index
         v = jnp.asarray(command)
         if slow.size:
-            is_rate = np.array([self.kinds[j] == "rate" for j in slow])
+            is_rate = self._slow_is_rate
             target = self.base.saturate(v)[slow]
             v = v.at[slow].set(jnp.where(is_rate, (target - a) / ts, target))
         return self.saturate_at(x, v, ts)
@@ -240,11 +227,11 @@ class ActuatedSystem(System):
         ``x`` (what a zero-order-hold regression should see): a rate-limited position
         ramps, a lag's relaxes exponentially toward its command."""
         _, a = self.split(x)
-        slow = np.array(self.slow_inputs, dtype=int)
+        slow = self._slow_index
         u = jnp.asarray(v)
         if not slow.size:
             return u
-        is_rate = np.array([self.kinds[j] == "rate" for j in slow])
+        is_rate = self._slow_is_rate
         tc = np.where(is_rate, 1.0, self.time_constants[slow])
         w = u[slow]
         lag_mean = w + (a - w) * (tc / ts) * (1.0 - np.exp(-ts / tc))
@@ -279,10 +266,7 @@ class ActuatedSystem(System):
                 f"actuators wrap a model of {self.base.n_states} and {self.base.n_inputs}"
             )
         return with_actuators(
-            plant,
-            rate_limits=np.where(np.array(self.kinds) == "rate", self.rates, np.inf),
-            time_constants=np.where(np.array(self.kinds) == "lag", self.time_constants, np.inf),
-            check=False,
+            plant, rate_limits=self.rates, time_constants=self.time_constants, check=False
         )
 
     def lift_cost(self, cost: Cost) -> ActuatedCost:
@@ -363,8 +347,8 @@ def with_actuators(
         raise TypeError(f"system must be an asap.System, got {type(system).__name__}")
     if isinstance(system, ActuatedSystem):
         raise TypeError("system already has actuators: wrap the model without them")
-    rates = per_input("rate_limits", rate_limits, system)
-    lags = per_input("time_constants", time_constants, system)
+    rates = per_input("rate_limits", rate_limits, system, "rate", "inf for unlimited")
+    lags = per_input("time_constants", time_constants, system, "time constant")
     both = np.isfinite(rates) & np.isfinite(lags)
     if np.any(both):
         raise ValueError(
