@@ -58,31 +58,15 @@ def closed_loop_steps(
     controls the controller commanded (equal to ``us`` without ``rate_limits``).
     Jittable and vmappable over runs.
     """
-    ts = controller.ts
-    if rate_limits is not None and not np.any(np.isfinite(rate_limits)):
-        rate_limits = None  # every actuator instant
-    follow = None
-    if rate_limits is not None and isinstance(plant, System):
-        follow = slow_actuators(plant, cost, plant_theta, rate_limits, ts, substeps)
-    step = None if rate_limits is None else jnp.asarray(np.asarray(rate_limits) * ts)
+    sample, tells = plant_sample(plant, cost, plant_theta, controller.ts, substeps, rate_limits)
 
     def run(carry, times):
         def body(carry, t):
             state, x, bad, actuator = carry
             state_new, command, info = controller.cycle(state, t, x)
-            if follow is not None:
-                x_next, dcost, u, reached = follow(t, x, actuator, command)
+            x_next, dcost, u, reached = sample(t, x, actuator, command)
+            if tells:
                 state_new = controller.with_applied_control(state_new, u)
-            else:
-                if step is None:
-                    # a plant with actuator states stops them at their bounds
-                    u = plant.saturate_at(x, command, ts) if isinstance(
-                        plant, ActuatedSystem) else command
-                else:  # a discrete plant's input jumps, by at most rate * ts a sample
-                    u = apply_rate_limits(actuator, command, step)
-                    state_new = controller.with_applied_control(state_new, u)
-                x_next, dcost = plant_step(plant, cost, plant_theta, t, x, u, ts, substeps)
-                reached = u
             finite = (
                 jnp.all(jnp.isfinite(x_next)) & jnp.all(jnp.isfinite(u)) & jnp.isfinite(dcost)
             )
@@ -103,6 +87,39 @@ def closed_loop_steps(
         return jax.lax.scan(body, carry, times)
 
     return run
+
+
+def plant_sample(plant: System | DiscretePlant, cost: Cost, plant_theta, ts: float,
+                 substeps: int, rate_limits: np.ndarray | None = None):
+    """The plant's side of one sample, for both engines: ``(sample, tells)``, where
+    ``sample(t, x, actuator, command) -> (x_next, cost increment, input received,
+    actuator at the end)`` and ``tells`` says whether the controller must be told the
+    input received (a slow actuator did not follow its command).
+
+    A [`System`][asap.system.System] behind ``rate_limits`` flies
+    [`slow_actuators`][asap.simulation.closed_loop.slow_actuators]; a discrete plant's input
+    jumps toward the command by at most ``rate * ts``
+    ([`apply_rate_limits`][asap.actuators.apply_rate_limits]); a plant with actuator states
+    ([`ActuatedSystem`][asap.actuators.ActuatedSystem]) stops them at their bounds. Rates that
+    are all infinite are instant actuators.
+    """
+    if rate_limits is not None and not np.any(np.isfinite(rate_limits)):
+        rate_limits = None
+    if rate_limits is not None and isinstance(plant, System):
+        return slow_actuators(plant, cost, plant_theta, rate_limits, ts, substeps), True
+    jump = None if rate_limits is None else jnp.asarray(np.asarray(rate_limits) * ts)
+
+    def sample(t, x, actuator, command):
+        if jump is not None:
+            u = apply_rate_limits(actuator, command, jump)
+        elif isinstance(plant, ActuatedSystem):
+            u = plant.saturate_at(x, command, ts)
+        else:
+            u = command
+        x_next, dcost = plant_step(plant, cost, plant_theta, t, x, u, ts, substeps)
+        return x_next, dcost, u, u
+
+    return sample, jump is not None
 
 
 def slow_actuators(plant: System, cost: Cost, plant_theta, rates: np.ndarray, ts: float,
@@ -151,19 +168,12 @@ def actuated_plant(plant, controller: Controller, x0s, rate_limits):
         return plant, x0s, rate_limits
     if rate_limits is not None:
         rates = as_rate_limits(rate_limits, plant)
-        own = np.where(np.array(model.kinds) == "rate", model.rates, np.inf)
-        if not np.allclose(rates, own, rtol=1e-12, atol=0.0):
+        if not np.allclose(rates, model.rates, rtol=1e-12, atol=0.0):
             raise ValueError(
                 f"rate_limits {rates.tolist()} differ from those of the controller's model "
-                f"{own.tolist()}: the plant flies behind the model's actuators (give "
+                f"{model.rates.tolist()}: the plant flies behind the model's actuators (give "
                 "rate_limits=None, or build the model with these)"
             )
-    x0s = np.asarray(x0s, dtype=np.float64)
-    if x0s.shape[-1] not in (model.base.n_states, model.n_states):
-        raise ValueError(
-            f"x0 must hold the plant's {model.base.n_states} states or the controller's "
-            f"{model.n_states} (with the actuators' positions), got {x0s.shape[-1]}"
-        )
     return model.around(plant), model.full_state(x0s), None
 
 
@@ -405,16 +415,8 @@ def run_loop(
     every cycle.
     """
     cycle = jit(controller.cycle)
-    step = jit(
-        lambda t, x, u: plant_step(plant, cost, plant_theta, t, x, u, controller.ts, substeps)
-    )
-    if rates is not None and not np.any(np.isfinite(rates)):
-        rates = None  # every actuator instant
-    limit = None if rates is None else jnp.asarray(rates * controller.ts)
-    follow = None
-    if rates is not None and isinstance(plant, System):
-        follow = jit(slow_actuators(plant, cost, plant_theta, rates, controller.ts, substeps))
-    end_stops = jit(lambda x, u: plant.saturate_at(x, u, controller.ts))
+    sample, tells = plant_sample(plant, cost, plant_theta, controller.ts, substeps, rates)
+    sample = jit(sample)
     tell = jit(controller.with_applied_control)
     state, x = state0, x0
     actuator = jnp.asarray(controller.last_control(state0))
@@ -438,17 +440,9 @@ def run_loop(
         start = time.perf_counter()
         state_new, command, info = jax.block_until_ready(cycle(state, t, x))
         cycle_times.append(time.perf_counter() - start)
-        if follow is not None:
-            x_next, dcost, u, reached = follow(t, x, actuator, command)
+        x_next, dcost, u, reached = sample(t, x, actuator, command)
+        if tells:
             state_new = tell(state_new, u)
-        else:
-            if limit is None:
-                u = end_stops(x, command) if isinstance(plant, ActuatedSystem) else command
-            else:
-                u = apply_rate_limits(actuator, command, limit)
-                state_new = tell(state_new, u)
-            x_next, dcost = step(t, x, u)
-            reached = u
         finite = bool(jnp.all(jnp.isfinite(x_next))) and bool(jnp.all(jnp.isfinite(u)))
         if not (finite and bool(jnp.isfinite(dcost))):
             bad = True
