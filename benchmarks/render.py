@@ -116,6 +116,12 @@ def median(values: list[float]) -> float | None:
     return values[n // 2] if n % 2 else 0.5 * (values[n // 2 - 1] + values[n // 2])
 
 
+def lost(run: dict) -> bool:
+    """Whether a run lost the track: diverged, or the fish's ``lost_circle`` (as the
+    studies' ``asap.studies.report.lost`` counts it)."""
+    return bool(run["diverged"] or run.get("lost_circle", False))
+
+
 def zetas_of(rows) -> list[float]:
     seen: list[float] = []
     for r in rows:
@@ -135,14 +141,15 @@ def study_table(name: str, command: str | None = None) -> str:
         a = find(rows, "adaptive", zeta, "uniform")["rmse_position_m"]
         n = find(rows, "non-adaptive", zeta, "uniform")["rmse_position_m"]
         am, nm = mixed(rows, "adaptive", zeta), mixed(rows, "non-adaptive", zeta)
-        lost = sum(1 for r in rows if r["controller"] == "sac2" and r["variant"] == "adaptive"
-                   and math.isclose(r["zeta"], zeta) and r["diverged"])
+        diverged = sum(1 for r in rows if r["controller"] == "sac2"
+                       and r["variant"] == "adaptive" and math.isclose(r["zeta"], zeta)
+                       and r["diverged"])
         body.append([
             pct(zeta), num(a), f"{a / oracle:.2f}", num(n), f"{n / oracle:.2f}",
             f"{num(median(am))} [{num(am[-1]) if am else 'n/a'}]",
             f"{num(median(nm))} [{num(nm[-1]) if nm else 'n/a'}]",
             f"{sum(1 for v in am if v <= 1.5 * oracle)} of {len(am)}",
-            str(lost),
+            str(diverged),
         ])
     timing = load(f"{name}/timing.json")
     head = ["zeta", "adaptive, uniform", "/ oracle", "non-adaptive, uniform", "/ oracle",
@@ -178,8 +185,8 @@ def unknown_starts() -> str:
             pairs.setdefault(r["seed"], {})[r["variant"]] = r
         better = sum(p["adaptive"]["rmse_position_m"] < p["non-adaptive"]["rmse_position_m"]
                      for p in pairs.values())
-        lost = [sum(r["diverged"] or r.get("lost_circle", False) for r in runs
-                    if r["variant"] == v) for v in ("adaptive", "non-adaptive")]
+        lost_runs = [sum(lost(r) for r in runs if r["variant"] == v)
+                     for v in ("adaptive", "non-adaptive")]
         start = median(sorted(r["initial_param_rel_error"] for r in runs
                               if r["variant"] == "adaptive"))
         end = median(sorted(r["final_param_rel_error"] for r in runs
@@ -187,7 +194,7 @@ def unknown_starts() -> str:
         body.append([name, str(len(a)), num(oracle), f"{num(median(a))} [{num(a[-1])}]",
                      f"{sum(v <= 2.0 * oracle for v in a)} of {len(a)}",
                      f"{num(median(n))} [{num(n[-1])}]", f"{better} of {len(pairs)}",
-                     f"{lost[0]} / {lost[1]}", f"{num(start)} -> {num(end)}"])
+                     f"{lost_runs[0]} / {lost_runs[1]}", f"{num(start)} -> {num(end)}"])
         machines.append((load(f"{name}/timing.json")["machine_at_start"], name))
     if not body:
         raise FileNotFoundError("no completely unknown runs in the studies' metrics.json")
@@ -213,7 +220,7 @@ def estimator_comparison() -> str:
             oracle = find(rows, "oracle")["rmse_position_m"]
             known = [r for r in rows if r["pattern"] in ("uniform", "mixed")]
             adaptive = [r for r in known if r["variant"] == "adaptive"]
-            lost = sum(r["diverged"] or r.get("lost_circle", False) for r in adaptive)
+            lost_runs = sum(lost(r) for r in adaptive)
             cells = worse = 0
             for zeta in zetas_of(rows):
                 a = find(rows, "adaptive", zeta, "uniform")["rmse_position_m"]
@@ -230,7 +237,7 @@ def estimator_comparison() -> str:
             un = {r["seed"]: r["rmse_position_m"] for r in unknown
                   if r["variant"] == "non-adaptive"}
             body.append([
-                name, label, f"{lost} of {len(adaptive)}", f"{cells - worse} of {cells}",
+                name, label, f"{lost_runs} of {len(adaptive)}", f"{cells - worse} of {cells}",
                 f"{sum(v <= 1.5 * oracle for v in half)} of {len(half)}",
                 f"{num(start)} -> {num(end)}",
                 f"{sum(r['rmse_position_m'] <= 2 * oracle for r in ua)} of {len(ua)}",

@@ -23,6 +23,7 @@ from asap.estimation import (
 )
 from asap.integrators import rk4_step
 from asap.models import cart_pendulum
+from online_runs import run_online
 
 # ---------------------------------------------------------------------------- helpers
 
@@ -76,24 +77,6 @@ def simulate(system, theta, x0, inputs, ts, substeps=10):
         jnp.asarray(x0), jnp.asarray(inputs)
     )
     return np.concatenate([np.asarray(x0)[None], np.asarray(xs)]), np.asarray(fine)
-
-
-@functools.cache
-def _online_runner(est):
-    """One compiled scan per estimator, reused across tests with data of one shape."""
-
-    def body(s, xu):
-        s = est.update(s, xu[0], xu[1])
-        return s, (s, est.estimate(s))
-
-    return jax.jit(lambda s, x, u: jax.lax.scan(body, s, (x, u))[1])
-
-
-def run_online(est, theta0, xs, inputs):
-    """Feed ``x_k`` with ``u_prev = u_{k-1}`` (``u_0`` at the first, ignored) to ``est``."""
-    u_prev = np.concatenate([inputs[:1], inputs])[: len(xs)]
-    states, estimates = _online_runner(est)(est.init(theta0), jnp.asarray(xs), jnp.asarray(u_prev))
-    return states, np.asarray(estimates)
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,6 @@ excitation measures."""
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +12,7 @@ import asap  # noqa: F401 - enables float64
 from asap import System
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.integrators import rk4_step
+from online_runs import run_online
 
 TS = 0.02
 N = 1000  # 20 s
@@ -54,21 +53,6 @@ def _multisine(n=N):
     return (np.sin(1.3 * t) + 0.7 * np.sin(3.1 * t + 1.0) + 0.5 * np.sin(7.7 * t))[:, None]
 
 
-@functools.cache
-def _runner(est):
-    def body(s, xu):
-        s = est.update(s, xu[0], xu[1])
-        return s, (s, est.estimate(s))
-
-    return jax.jit(lambda s, x, u: jax.lax.scan(body, s, (x, u))[1])
-
-
-def _run(est, theta0, xs, inputs):
-    u_prev = np.concatenate([inputs[:1], inputs])[: len(xs)]
-    states, estimates = _runner(est)(est.init(theta0), jnp.asarray(xs), jnp.asarray(u_prev))
-    return states, np.asarray(estimates)
-
-
 def _estimator(units, scale="initial", p0=1e4):
     lp = LinearParameterisation(_oscillator(units), rows=("x1",))
     return OnlineEstimator(lp, DiscreteRLS(3, p0=p0), ts=TS, hold="foh", scale=scale)
@@ -88,7 +72,7 @@ def runs(data):
     for name, units in (("unit", np.ones(3)), ("other", UNITS)):
         for scale in ("initial", "none"):
             est = _estimator(units, scale)
-            out[name, scale] = (est, *_run(est, 0.5 * THETA * units, xs, inputs))
+            out[name, scale] = (est, *run_online(est, 0.5 * THETA * units, xs, inputs))
     return out
 
 
@@ -113,8 +97,8 @@ def test_scaled_estimates_do_not_depend_on_the_units(runs):
 def test_scaled_converges_as_fast_as_plain_rls(data):
     # both with a prior too weak to matter (p0 = 1e8), the scaled one in badly chosen units
     inputs, xs = data
-    scaled = _run(_estimator(UNITS, "initial", 1e8), 0.5 * THETA * UNITS, xs, inputs)[1]
-    plain = _run(_estimator(np.ones(3), "none", 1e8), 0.5 * THETA, xs, inputs)[1]
+    scaled = run_online(_estimator(UNITS, "initial", 1e8), 0.5 * THETA * UNITS, xs, inputs)[1]
+    plain = run_online(_estimator(np.ones(3), "none", 1e8), 0.5 * THETA, xs, inputs)[1]
     err_scaled = np.abs(scaled / UNITS / THETA - 1.0).max(axis=1)
     err_plain = np.abs(plain / THETA - 1.0).max(axis=1)
     first = [int(np.argmax(e < 1e-2)) for e in (err_scaled, err_plain)]
@@ -139,7 +123,7 @@ def test_a_direction_without_excitation_is_left_alone(data):
     xs = _simulate(_oscillator(np.ones(3)), np.zeros((n, 1)), x0=(0.5, 0.3))
     est = _estimator(UNITS)
     theta0 = 0.5 * THETA * UNITS
-    states, estimates = _run(est, theta0, xs, np.zeros((n, 1)))
+    states, estimates = run_online(est, theta0, xs, np.zeros((n, 1)))
     # the blind parameter and its row and column of P keep their initial values exactly:
     # P(0) is diagonal in eta, and the updates only couple excited parameters
     np.testing.assert_array_equal(estimates[:, 2], theta0[2])
