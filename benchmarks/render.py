@@ -255,6 +255,33 @@ def estimator_comparison() -> str:
     return "\n".join(lines)
 
 
+def fish_basin() -> str:
+    """For each lost fish run, the oracle restarted from the states the run passed through:
+    from when on the run was lost, whatever the estimator learns after."""
+    data = load("fish-basin.json")
+    runs: dict[str, list[dict]] = {}
+    for r in data["restarts"]:
+        runs.setdefault(r["run"], []).append(r)
+    times = sorted({r["time_s"] for r in data["restarts"]})
+    body = []
+    for name, rows in runs.items():
+        by_time = {r["time_s"]: r for r in rows}
+        cells = [f"{num(by_time[t]['oracle_second_lap_rmse_m'])}"
+                 + (" (lost)" if by_time[t]["oracle_lost_circle"] else "") for t in times]
+        error = by_time[times[-1]]["position_error_at_time_m"]
+        body.append([name.replace("_", " "), num(rows[0]["run_second_lap_rmse_m"]),
+                     *cells, num(error)])
+    head = ["run", "its second-lap RMSE", *(f"oracle from its state at {t:g} s" for t in times),
+            f"its position error at {times[-1]:g} s"]
+    return "\n".join([
+        "Second-lap position RMSE in m of the oracle restarted from each run's state at a "
+        f"time, rotated back to the start of the circle (lost: above {data['tracking_bound_m']:g} "
+        "m); the first row restarts the oracle from its own states, the check of the mapping:",
+        "", table(head, body), "",
+        provenance(data["machine"], f"`{data['command']}`"),
+    ])
+
+
 def cart_pendulum_table() -> str:
     data = load("cart-pendulum/metrics.json")
     body = []
@@ -495,6 +522,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "nmpc-baseline": nmpc_baseline,
     "unknown-starts": unknown_starts,
     "estimators": estimator_comparison,
+    "fish-basin": fish_basin,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,
