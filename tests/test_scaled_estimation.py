@@ -146,3 +146,30 @@ def test_scale_argument_is_checked():
     fixed = OnlineEstimator(lp, DiscreteRLS(3, p0=1.0), ts=TS, scale=[1.0, 2.0, 4.0])
     np.testing.assert_array_equal(np.asarray(fixed.scales(lp.system.params)), [1.0, 2.0, 4.0])
     assert not OnlineEstimator(lp, DiscreteRLS(3, p0=1.0), ts=TS).scaled
+
+
+def test_projection_never_leaves_the_physical_set(data):
+    # the physical set of the model as the box (k, c, g >= 0, and k within a factor of 4 of
+    # the truth), in other units. A plant with a little negative damping (an energy source
+    # the model has not got) pushes the unconstrained damping estimate below zero: the
+    # projected one never leaves the set and rests on its bound. On the true plant the
+    # unconstrained estimates stay inside, and the projection then changes nothing.
+    inputs, xs_true = data
+    theta0 = 0.5 * THETA * UNITS
+    lower = np.array([0.25 * THETA[0], 0.0, 0.0]) * UNITS
+    upper = np.array([4.0 * THETA[0], np.inf, np.inf]) * UNITS
+    lp = LinearParameterisation(_oscillator(UNITS), rows=("x1",))
+    boxed, free = (
+        OnlineEstimator(lp, DiscreteRLS(3, p0=1e4, bounds=bounds), ts=TS, hold="foh",
+                        scale="initial")
+        for bounds in ((lower, upper), None)
+    )
+    source = _simulate(_oscillator(np.ones(3)).with_params(THETA * [1.0, -0.1, 1.0]), inputs)
+    estimates = run_online(boxed, theta0, source, inputs)[1]
+    assert run_online(free, theta0, source, inputs)[1][-1, 1] < -0.01 * THETA[1] * UNITS[1]
+    assert np.all((estimates >= lower) & (estimates <= upper))
+    assert estimates[-1, 1] == 0.0
+
+    inside, unconstrained = (run_online(e, theta0, xs_true, inputs)[1] for e in (boxed, free))
+    assert np.all((unconstrained >= lower) & (unconstrained <= upper))
+    np.testing.assert_array_equal(inside, unconstrained)
