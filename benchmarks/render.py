@@ -208,11 +208,11 @@ def unknown_starts() -> str:
     return "\n".join(lines)
 
 
-def estimator_comparison() -> str:
-    """The paper's estimator against the scaled one, in both studies, by the targets of
+def estimator_comparison(studies: tuple[str, ...] = ("glider", "fish")) -> str:
+    """The paper's estimator against the scaled one, in ``studies``, by the targets of
     adaptation that never makes tracking worse."""
     body, machines = [], []
-    for name in ("glider", "fish"):
+    for name in studies:
         for label, folder in (("paper", name), ("scaled", f"{name}-scaled")):
             if not (RESULTS / folder / "metrics.json").is_file():
                 continue
@@ -522,6 +522,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "nmpc-baseline": nmpc_baseline,
     "unknown-starts": unknown_starts,
     "estimators": estimator_comparison,
+    "glider-estimators": lambda: estimator_comparison(("glider",)),
+    "fish-estimators": lambda: estimator_comparison(("fish",)),
     "fish-basin": fish_basin,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
