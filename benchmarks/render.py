@@ -208,12 +208,23 @@ def unknown_starts() -> str:
     return "\n".join(lines)
 
 
-def estimator_comparison(studies: tuple[str, ...] = ("glider", "fish")) -> str:
-    """The paper's estimator against the scaled one, in ``studies``, by the targets of
-    adaptation that never makes tracking worse."""
+ESTIMATOR_STUDIES = {
+    "glider": ("glider", "asap reproduce glider"),
+    "fish": ("fish", "asap reproduce fish"),
+    "glider-rate-limited": ("glider, slow actuators",
+                            "asap reproduce glider --rate-limits 0.005 0.02"),
+}
+"""The results folders that have a scaled twin (``FOLDER-scaled``): their label in the
+tables and the command that writes them."""
+
+
+def estimator_comparison(studies: tuple[str, ...] = tuple(ESTIMATOR_STUDIES)) -> str:
+    """The paper's estimator against the scaled one, in ``studies`` (keys of
+    ``ESTIMATOR_STUDIES``), by the targets of adaptation that never makes tracking worse."""
     body, machines = [], []
-    for name in studies:
-        for label, folder in (("paper", name), ("scaled", f"{name}-scaled")):
+    for study in studies:
+        name, command = ESTIMATOR_STUDIES[study]
+        for label, folder in (("paper", study), ("scaled", f"{study}-scaled")):
             if not (RESULTS / folder / "metrics.json").is_file():
                 continue
             rows = [r for r in study_rows(folder) if r["controller"] == "sac2"]
@@ -243,15 +254,14 @@ def estimator_comparison(studies: tuple[str, ...] = ("glider", "fish")) -> str:
                 f"{sum(r['rmse_position_m'] <= 2 * oracle for r in ua)} of {len(ua)}",
                 f"{sum(r['rmse_position_m'] < un[r['seed']] for r in ua)} of {len(ua)}",
             ])
-            machines.append((load(f"{folder}/timing.json")["machine_at_start"], name, label))
+            machines.append((load(f"{folder}/timing.json")["machine_at_start"],
+                             command + ("" if label == "paper" else " --estimator scaled")))
     head = ["study", "estimator", "adaptive runs lost", "adaptive ≤ non-adaptive "
             "(uniform and mixed median, per zeta)", "mixed ±50 % within 1.5 × oracle",
             "parameter error, median: start -> end", "unknown: within 2 × oracle",
             "unknown: better than non-adaptive"]
     lines = [table(head, body), ""]
-    lines += [provenance(m, f"`asap reproduce {n}" + ("`" if lb == "paper" else
-                                                     " --estimator scaled`"))
-              for m, n, lb in machines]
+    lines += [provenance(m, f"`{c}`") for m, c in machines]
     return "\n".join(lines)
 
 
@@ -522,7 +532,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "nmpc-baseline": nmpc_baseline,
     "unknown-starts": unknown_starts,
     "estimators": estimator_comparison,
-    "glider-estimators": lambda: estimator_comparison(("glider",)),
+    "glider-estimators": lambda: estimator_comparison(("glider", "glider-rate-limited")),
     "fish-estimators": lambda: estimator_comparison(("fish",)),
     "fish-basin": fish_basin,
     "bench-cycles": bench_cycles,
