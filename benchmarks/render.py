@@ -416,28 +416,45 @@ def headline() -> str:
     cart_rows.append(["saclib (C++, first order)", f"{ref['tracking_cost']:.0f}",
                       f"{ref['upright_from_s']:.2f} s", ""])
 
-    study_rows_ = []
+    study_rows_, study_machines = [], []
     for name, focus in (("glider", 0.5), ("fish", 0.9)):
         rows = study_rows(name)
+        scaled = study_rows(f"{name}-scaled")
         oracle = find(rows, "oracle")["rmse_position_m"]
         for zeta in (focus, -focus):
             a = find(rows, "adaptive", zeta, "uniform")["rmse_position_m"]
             n = find(rows, "non-adaptive", zeta, "uniform")["rmse_position_m"]
             am, nm = mixed(rows, "adaptive", zeta), mixed(rows, "non-adaptive", zeta)
-            study_rows_.append([name, pct(zeta), num(oracle), num(a), num(n),
-                                num(median(am)), num(median(nm))])
+            sa = find(scaled, "adaptive", zeta, "uniform")["rmse_position_m"]
+            sm = mixed(scaled, "adaptive", zeta)
+            study_rows_.append([name, pct(zeta), num(oracle), num(a), num(sa), num(n),
+                                num(median(am)), num(median(sm)), num(median(nm))])
+        for folder in (name, f"{name}-scaled"):
+            m = load(f"{folder}/timing.json")["machine_at_start"]
+            study_machines.append(((m.get("date") or "undated")[:10],
+                                   m.get("commit") or "an installed copy",
+                                   f"{m.get('cpus_usable') or m.get('cpus')} × "
+                                   f"{m.get('cpu_model') or 'CPU'}"))
+    when = sorted(set(study_machines))
+    studies_line = "*The studies: `asap reproduce glider|fish [--estimator scaled]`, " + "; ".join(
+        f"{d}, commit `{c}`, {cpu}" for d, c, cpu in when) + ".*"
 
     parts = [
         "**Cart-pendulum swing-up** (T = 1.2 s, ts = 1/60 s, |u| ≤ 10 m/s², from hanging):",
         "",
         table(["controller", "tracking cost", "upright for good from", "cycle"], cart_rows),
         "",
+        provenance(cart["machine"], "`asap reproduce cart-pendulum`"),
+        "",
         "**The paper's studies**, position RMSE in m over the whole run, second-order SAC "
         "(uniform: every parameter off by zeta; mixed: each off by zeta in a random "
         "direction, 10 patterns):",
         "",
-        table(["study", "zeta", "oracle", "adaptive", "non-adaptive",
-               "adaptive, mixed median", "non-adaptive, mixed median"], study_rows_),
+        table(["study", "zeta", "oracle", "adaptive", "adaptive, scaled estimator",
+               "non-adaptive", "adaptive, mixed median", "adaptive scaled, mixed median",
+               "non-adaptive, mixed median"], study_rows_),
+        "",
+        studies_line,
     ]
     data = bench()
     baseline = data.get("baseline")
@@ -462,6 +479,7 @@ def headline() -> str:
         ]
         extra = [provenance(nmpc["machine"], "NMPC against SAC")]
     elif baseline and "scenarios" in baseline:
+        extra = [provenance(data["machine"], "NMPC against SAC")]
         rows = []
         for r in baseline["scenarios"]:
             rows.append([r["scenario"], f"{r['nmpc']['step_ms_median']:.1f} ms",
@@ -475,11 +493,7 @@ def headline() -> str:
             table(["scenario", "NMPC step", "SAC step", "speed-up", "NMPC RMSE, m",
                    "SAC RMSE, m"], rows),
         ]
-    parts += [
-        "",
-        provenance(data["machine"], "Measured"),
-        *extra,
-    ]
+    parts += ["", *extra]
     return "\n".join(parts)
 
 
