@@ -192,6 +192,25 @@ def test_targets_with_synthetic_rows():
     assert t["horizon_linearity_max_relative_residual"]["met"] is True
 
 
+def test_each_target_states_its_direction_and_is_judged_by_it():
+    # a speed-up is a target to reach, a ratio of errors or a time one to stay under
+    rows = [{"scenario": name, "best_sac": {"step_ms_median": 0.5},
+             "best_rmse_ratio_over_nmpc": 1.1, "best_speedup": speedup,
+             "best_m0_reversals_ratio_over_nmpc": 0.5}
+            for name, speedup in (("true-params", 25.0), ("adaptive", 21.0))]
+    baseline = {"speedup": 30.0, "rmse_ratio_sac_over_nmpc": 1.7, "scenarios": rows}
+    t = {x["name"]: x for x in bench.evaluate_targets([], None, baseline)}
+    assert {n for n, x in t.items() if x["comparison"] == ">="} == {
+        "nmpc_speedup", "best_sac_speedup"}
+    for x in t.values():
+        if x["measured"] is not None:
+            at_least = x["measured"] >= x["limit"]
+            at_most = x["measured"] <= x["limit"]
+            assert x["met"] == (at_least if x["comparison"] == ">=" else at_most)
+    assert t["best_sac_speedup"]["measured"] == 21.0 and t["best_sac_speedup"]["met"]
+    assert not t["nmpc_speedup"]["met"] and not t["rmse_ratio_sac_over_nmpc"]["met"]
+
+
 def test_json_ready_refuses_nothing_json_cannot_hold():
     out = json_ready({"a": np.float64("nan"), "b": (np.int64(3), np.bool_(True)),
                       "c": np.arange(2.0)})

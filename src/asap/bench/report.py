@@ -101,7 +101,7 @@ def format_report(results: dict) -> str:
     for t in results["targets"]:
         verdict = {True: "met", False: "NOT met", None: "not measured"}[t["met"]]
         measured = "-" if t["measured"] is None else f"{t['measured']:.4g}"
-        cmp = ">=" if t["name"] == "nmpc_speedup" else "<="
-        lines.append(f"  {t['description']}: {measured} {t['unit']} ({cmp} {t['limit']:g}): "
+        lines.append(f"  {t['description']}: {measured} {t['unit']} "
+                     f"({t['comparison']} {t['limit']:g}): "
                      f"{verdict}")
     return "\n".join(lines)

@@ -14,6 +14,7 @@ TARGETS = {
     "rmse_ratio_sac_over_nmpc": 1.5,
     "best_sac_rmse_ratio_over_nmpc": 1.2,
     "best_sac_speedup": 20.0,
+    "best_sac_m0_reversals_ratio": 1.0,
     "best_sac_adaptive_median_ms": 1.0,
 }
 """The speed targets (2-core machine, one process); see
@@ -37,15 +38,17 @@ def evaluate_targets(
     Returns
     -------
     list of dict
-        Per target: ``name``, ``description``, ``limit``, ``unit``, ``measured`` and
-        ``met`` (``None`` where the measurement was not made).
+        Per target: ``name``, ``description``, ``limit``, ``comparison`` (``"<="``: at
+        most the limit; ``">="``: at least), ``unit``, ``measured`` and ``met`` (``None``
+        where the measurement was not made).
     """
 
     def target(name, description, limit, measured, unit, higher_is_better=False):
         met = None if measured is None else bool(
             measured >= limit if higher_is_better else measured <= limit
         )
-        return {"name": name, "description": description, "limit": limit, "unit": unit,
+        return {"name": name, "description": description, "limit": limit,
+                "comparison": ">=" if higher_is_better else "<=", "unit": unit,
                 "measured": measured, "met": met}
 
     def find(system, order, adaptive, horizon):
@@ -96,7 +99,8 @@ def evaluate_targets(
                        higher_is_better=True),
                 target("best_sac_m0_reversals_ratio",
                        "best SAC m0 reversals per 100 s / the NMPC's, worst scenario",
-                       1.0, max(r["best_m0_reversals_ratio_over_nmpc"] or 0.0 for r in rows),
+                       TARGETS["best_sac_m0_reversals_ratio"],
+                       max(r["best_m0_reversals_ratio_over_nmpc"] or 0.0 for r in rows),
                        "x"),
                 target("best_sac_adaptive_median_ms",
                        "best SAC's second-order adaptive step, median, worst scenario",
