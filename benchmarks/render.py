@@ -375,6 +375,18 @@ def bench_nmpc() -> str:
     ])
 
 
+def bench_targets() -> str:
+    """Each target of ``asap bench``, its limit, what the committed run measured, met or not."""
+    data = bench()
+    verdicts = {True: "met", False: "**not met**", None: "not measured"}
+    signs = {"<=": "≤", ">=": "≥"}
+    body = [[t["description"], f"{signs[t['comparison']]} {t['limit']:g} {t['unit']}",
+             "n/a" if t["measured"] is None else f"{t['measured']:.3g} {t['unit']}",
+             verdicts[t["met"]]] for t in data["targets"]]
+    return "\n".join([table(["target", "limit", "measured", "verdict"], body), "",
+                      provenance(data["machine"], "`asap bench`")])
+
+
 def bench_studies() -> str:
     studies = bench().get("studies") or {}
     body = []
@@ -553,6 +565,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,
     "bench-studies": bench_studies,
+    "bench-targets": bench_targets,
     "cycle-time": cycle_time,
 }
 """What each marker name renders."""
