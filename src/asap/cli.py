@@ -12,6 +12,7 @@ from asap.bench import format_report, run_bench
 from asap.compilation import DEFAULT_CACHE_DIR, backend_started, configure_cpu
 from asap.identification import identify_fish
 from asap.studies.registry import STUDIES, get_study
+from asap.studies.settings import ESTIMATORS
 from asap.sweep import run_sweep, summary_text
 from asap.version import __version__
 
@@ -133,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
         "actuator-aware with --rate-limits)",
     )
     rep.add_argument(
-        "--estimator", default=None, choices=["paper", "scaled"],
+        "--estimator", default=None, choices=sorted(ESTIMATORS),
         help="glider, fish: the estimator (default: the paper's RLS; scaled: in the "
         "parameters relative to their initial estimates)",
     )
