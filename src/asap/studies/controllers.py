@@ -34,9 +34,11 @@ def controller_model(spec: StudySpec, config: StudyConfig) -> System:
     return with_actuators(spec.controller_model, rate_limits=config.plant.rate_limits)
 
 
-def default_estimator(model: System, config: StudyConfig) -> OnlineEstimator:
-    """Every parameter unknown, one discrete RLS (15)-(17) per state equation."""
-    lp = LinearParameterisation(model)
+def default_estimator(model: System, config: StudyConfig, rows=None) -> OnlineEstimator:
+    """Every parameter unknown, one discrete RLS (15)-(17) per state equation (of
+    ``rows``, default every equation that holds an unknown parameter), with the settings of
+    ``config.estimator``."""
+    lp = LinearParameterisation(model, rows=rows)
     rls = DiscreteRLS(lp.n_unknown, p0=config.estimator.p0)
     return OnlineEstimator(
         lp, rls, ts=config.controller.ts, pole=config.estimator.filter_pole,

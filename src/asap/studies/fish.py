@@ -39,10 +39,11 @@ import numpy as np
 
 from asap.compilation import DEFAULT_CACHE_DIR
 from asap.cost import QuadraticTrackingCost
-from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
+from asap.estimation import OnlineEstimator
 from asap.plotting import pyplot, save_figure
 from asap.simulation import SimulationResult
 from asap.studies.cases import zeta_label
+from asap.studies.controllers import default_estimator
 from asap.studies.figures import focus
 from asap.studies.report import find_run, fmt, rmse_table, select
 from asap.studies.runner import run_study
@@ -235,12 +236,7 @@ def fish_plant(params=None, omega_a: float = OMEGA_A, *,
 def fish_estimator(config: StudyConfig) -> OnlineEstimator:
     """One discrete RLS (15)-(17) per velocity equation (36)-(38), ``P(0) = p0 I`` (in the
     parameters' units, or relative to the initial estimate with ``scaling="initial"``)."""
-    lp = LinearParameterisation(fish_model(), rows=("v1", "v2", "omega"))
-    rls = DiscreteRLS(lp.n_unknown, p0=config.estimator.p0)
-    return OnlineEstimator(
-        lp, rls, ts=config.controller.ts, pole=config.estimator.filter_pole,
-        hold=config.estimator.filter_hold, scale=config.estimator.scaling,
-    )
+    return default_estimator(fish_model(), config, rows=("v1", "v2", "omega"))
 
 
 # ---------------------------------------------------------------------- configuration
