@@ -209,6 +209,11 @@ class OnlineEstimator:
         object.__setattr__(self, "_group_params", params)
         object.__setattr__(self, "_group_rows", np.asarray([g.rows for g in lp.groups]))
         object.__setattr__(self, "_group_p0", p0)
+        # P0^(1/2) of each group (zero in the padding), for the unit-free excitation
+        root = np.stack([_sqrtm(p) for p in p0])
+        object.__setattr__(
+            self, "_group_p0_root", np.where(active[:, :, None] & active[:, None, :], root, 0.0)
+        )
         object.__setattr__(self, "_group_bounds", (lower, upper))
         object.__setattr__(self, "_flat_estimates", flat)
 
@@ -416,8 +421,7 @@ class OnlineEstimator:
         ``p0^(1/2) N S p0^(1/2)`` with ``N = 1 / (1 - w)`` the window's effective number of
         samples, in the estimator's coordinates (zero in the padding)."""
         w = float(np.exp(-self.ts / self.excitation_window))
-        root = np.stack([_sqrtm(p) for p in self._group_p0])  # (G, p, p); padding: 1
-        root = np.where(self._active[:, :, None] & self._active[:, None, :], root, 0.0)
+        root = self._group_p0_root
         info = state.information / (1.0 - w)
         return jnp.einsum("gij,...gjk,gkl->...gil", root, info, root)
 
