@@ -73,6 +73,16 @@ def position_error(result: SimulationResult, position: tuple[int, int]) -> np.nd
     return np.sqrt(np.sum(e**2, axis=1))
 
 
+def relative_error(theta: np.ndarray, theta_star: np.ndarray) -> np.ndarray:
+    """``(theta - theta*) / |theta*|`` per parameter (over the last axis)."""
+    return (theta - theta_star) / np.abs(theta_star)
+
+
+def rms(rel: np.ndarray) -> np.ndarray:
+    """The RMS over the parameters (the last axis) of relative errors."""
+    return np.sqrt(np.mean(rel**2, axis=-1))
+
+
 def run_metrics(
     spec: StudySpec, config: StudyConfig, case: Case, result: SimulationResult, order: int
 ) -> dict[str, Any]:
@@ -81,7 +91,7 @@ def run_metrics(
     after = result.time >= config.cases.settle_time
     theta_star = spec.theta_star
     theta_final = np.asarray(result.info["theta"][-1])
-    rel = (theta_final - theta_star) / np.abs(theta_star)
+    rel = relative_error(theta_final, theta_star)
     diverged = bool(result.diverged or np.max(err) > config.cases.divergence_bound)
     late = result.time > 100.0
     row: dict[str, Any] = {
@@ -101,14 +111,12 @@ def run_metrics(
         "settle_time_s": config.cases.settle_time,
         "max_position_error_m": float(np.max(err)),
         "final_position_error_m": float(err[-1]),
-        "final_param_rel_error": float(np.sqrt(np.mean(rel**2))),
+        "final_param_rel_error": float(rms(rel)),
         "final_param_max_rel_error": float(np.max(np.abs(rel))),
         "final_param_norm_rel_error": float(
             np.linalg.norm(theta_final - theta_star) / np.linalg.norm(theta_star)
         ),
-        "initial_param_rel_error": float(
-            np.sqrt(np.mean(((case.theta0 - theta_star) / np.abs(theta_star)) ** 2))
-        ),
+        "initial_param_rel_error": float(rms(relative_error(case.theta0, theta_star))),
         "diverged": diverged,
         "stopped_non_finite": bool(result.diverged),
         "cycle_ms_median": float(np.median(result.cycle_time) * 1e3),
@@ -145,14 +153,12 @@ def estimation_course(result: SimulationResult, theta_star: np.ndarray) -> dict[
     ...), and per estimator group the median over the run of the unit-free excitation
     (``excitation_ratio_group0``, ...: the fraction of its prior variance that the last
     window's data remove from its least informed direction, in ``[0, 1)``)."""
-    theta = np.asarray(result.info["theta"])
-    rel = (theta - theta_star) / np.abs(theta_star)
-    rms = np.sqrt(np.mean(rel**2, axis=1))
+    error = rms(relative_error(np.asarray(result.info["theta"]), theta_star))
     times = np.asarray(result.time[:-1])
     out: dict[str, Any] = {}
     for at in ERROR_CHECKPOINTS:
         if times[-1] >= at:
-            out[f"param_rel_error_at_{at:g}s"] = float(rms[int(np.searchsorted(times, at))])
+            out[f"param_rel_error_at_{at:g}s"] = float(error[int(np.searchsorted(times, at))])
     ratio = result.info.get("excitation_ratio")
     if ratio is not None:
         ratio = np.asarray(ratio)
