@@ -23,6 +23,7 @@ from asap._io import write_json
 from asap.provenance import machine_info
 from asap.studies import fish
 from asap.studies.cases import Case, make_cases
+from asap.studies.metrics import position_error
 from asap.studies.runner import run_order
 from asap.studies.settings import ESTIMATORS, estimator_settings
 
@@ -38,7 +39,7 @@ def to_start(x: np.ndarray, t: float) -> np.ndarray:
 
 def second_lap_rmse(result) -> float:
     """Position RMSE over the second lap: the study's test of a lost circle."""
-    err = np.hypot(*(result.state[:, :2] - result.reference[:, :2]).T)
+    err = position_error(result, (0, 1))
     return float(np.sqrt(np.mean(err[result.time >= fish.SETTLE_TIME] ** 2)))
 
 
@@ -74,8 +75,7 @@ def main() -> None:
             "run": case.label,
             "run_second_lap_rmse_m": second_lap_rmse(result),
             "time_s": t,
-            "position_error_at_time_m": float(np.hypot(
-                *(result.state[k, :2] - result.reference[k, :2]))),
+            "position_error_at_time_m": float(position_error(result, (0, 1))[k]),
             "oracle_second_lap_rmse_m": rmse,
             "oracle_lost_circle": bool(rmse > fish.TRACKING_BOUND),
         })
