@@ -63,15 +63,20 @@ def pct(value: float) -> str:
     return f"{value * 100:+.0f} %"
 
 
-def provenance(machine: dict, what: str) -> str:
-    """The line under a table: when, at which commit, on which machine, at what load."""
+def measured_where(machine: dict) -> str:
+    """When, at which commit and on which machine a results file was measured."""
     date = (machine.get("date") or "undated")[:10]
     commit = machine.get("commit") or "an installed copy"
     cpus = machine.get("cpus_usable") or machine.get("cpus")
     model = machine.get("cpu_model") or "CPU"
+    return f"{date}, commit `{commit}`, {cpus} × {model}"
+
+
+def provenance(machine: dict, what: str) -> str:
+    """The line under a table: when, at which commit, on which machine, at what load."""
     load = machine.get("load_average_1_5_15") or machine.get("load_average")
     load_text = f", load average {load[0]:.2f}" if load else ""
-    return f"*{what}: {date}, commit `{commit}`, {cpus} × {model}{load_text}.*"
+    return f"*{what}: {measured_where(machine)}{load_text}.*"
 
 
 def upright(run: dict) -> str:
@@ -441,15 +446,10 @@ def headline() -> str:
             sm = mixed(scaled, "adaptive", zeta)
             study_rows_.append([name, pct(zeta), num(oracle), num(a), num(sa), num(n),
                                 num(median(am)), num(median(sm)), num(median(nm))])
-        for folder in (name, f"{name}-scaled"):
-            m = load(f"{folder}/timing.json")["machine_at_start"]
-            study_machines.append(((m.get("date") or "undated")[:10],
-                                   m.get("commit") or "an installed copy",
-                                   f"{m.get('cpus_usable') or m.get('cpus')} × "
-                                   f"{m.get('cpu_model') or 'CPU'}"))
-    when = sorted(set(study_machines))
-    studies_line = "*The studies: `asap reproduce glider|fish [--estimator scaled]`, " + "; ".join(
-        f"{d}, commit `{c}`, {cpu}" for d, c, cpu in when) + ".*"
+        study_machines += [measured_where(load(f"{folder}/timing.json")["machine_at_start"])
+                           for folder in (name, f"{name}-scaled")]
+    studies_line = ("*The studies: `asap reproduce glider|fish [--estimator scaled]`, "
+                    + "; ".join(sorted(set(study_machines))) + ".*")
 
     parts = [
         "**Cart-pendulum swing-up** (T = 1.2 s, ts = 1/60 s, |u| ≤ 10 m/s², from hanging):",
