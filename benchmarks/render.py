@@ -173,6 +173,18 @@ def study_table(name: str, command: str | None = None) -> str:
     ])
 
 
+def unknown_verdicts(runs: list[dict], oracle: float) -> tuple[int, int, int]:
+    """Of the completely unknown ``runs`` (adaptive and non-adaptive from each draw): how many
+    adaptive runs end within twice the ``oracle``'s RMSE, how many beat the non-adaptive run
+    from the same draw, and the number of draws."""
+    pairs: dict = {}
+    for r in runs:
+        pairs.setdefault(r["seed"], {})[r["variant"]] = r["rmse_position_m"]
+    within = sum(p["adaptive"] <= 2.0 * oracle for p in pairs.values())
+    better = sum(p["adaptive"] < p["non-adaptive"] for p in pairs.values())
+    return within, better, len(pairs)
+
+
 def unknown_starts() -> str:
     """The completely unknown starts of both studies (theta(0) within a factor of the
     truth), against the targets: adaptive within 2 x the oracle, better than non-adaptive."""
@@ -185,11 +197,7 @@ def unknown_starts() -> str:
         oracle = find(rows, "oracle")["rmse_position_m"]
         a = sorted(r["rmse_position_m"] for r in runs if r["variant"] == "adaptive")
         n = sorted(r["rmse_position_m"] for r in runs if r["variant"] == "non-adaptive")
-        pairs = {}
-        for r in runs:
-            pairs.setdefault(r["seed"], {})[r["variant"]] = r
-        better = sum(p["adaptive"]["rmse_position_m"] < p["non-adaptive"]["rmse_position_m"]
-                     for p in pairs.values())
+        within, better, draws = unknown_verdicts(runs, oracle)
         lost_runs = [sum(lost(r) for r in runs if r["variant"] == v)
                      for v in ("adaptive", "non-adaptive")]
         start = median(sorted(r["initial_param_rel_error"] for r in runs
@@ -197,8 +205,8 @@ def unknown_starts() -> str:
         end = median(sorted(r["final_param_rel_error"] for r in runs
                             if r["variant"] == "adaptive"))
         body.append([name, str(len(a)), num(oracle), f"{num(median(a))} [{num(a[-1])}]",
-                     f"{sum(v <= 2.0 * oracle for v in a)} of {len(a)}",
-                     f"{num(median(n))} [{num(n[-1])}]", f"{better} of {len(pairs)}",
+                     f"{within} of {draws}",
+                     f"{num(median(n))} [{num(n[-1])}]", f"{better} of {draws}",
                      f"{lost_runs[0]} / {lost_runs[1]}", f"{num(start)} -> {num(end)}"])
         machines.append((load(f"{name}/timing.json")["machine_at_start"], name))
     if not body:
@@ -248,16 +256,13 @@ def estimator_comparison(studies: tuple[str, ...] = tuple(ESTIMATOR_STUDIES)) ->
             half = [v for z in (0.5, -0.5) for v in mixed(rows, "adaptive", z)]
             start = median(sorted(r["initial_param_rel_error"] for r in adaptive))
             end = median(sorted(r["final_param_rel_error"] for r in adaptive))
-            unknown = [r for r in rows if r["pattern"] == "unknown"]
-            ua = [r for r in unknown if r["variant"] == "adaptive"]
-            un = {r["seed"]: r["rmse_position_m"] for r in unknown
-                  if r["variant"] == "non-adaptive"}
+            within, better, draws = unknown_verdicts(
+                [r for r in rows if r["pattern"] == "unknown"], oracle)
             body.append([
                 name, label, f"{lost_runs} of {len(adaptive)}", f"{cells - worse} of {cells}",
                 f"{sum(v <= 1.5 * oracle for v in half)} of {len(half)}",
                 f"{num(start)} -> {num(end)}",
-                f"{sum(r['rmse_position_m'] <= 2 * oracle for r in ua)} of {len(ua)}",
-                f"{sum(r['rmse_position_m'] < un[r['seed']] for r in ua)} of {len(ua)}",
+                f"{within} of {draws}", f"{better} of {draws}",
             ])
             machines.append((load(f"{folder}/timing.json")["machine_at_start"],
                              command + ("" if label == "paper" else " --estimator scaled")))
