@@ -29,8 +29,10 @@ from asap.studies.fish import (
     ZETAS,
     fish_config,
     fish_input_map,
+    fish_metrics,
     fish_model,
     fish_plant,
+    fish_reference,
     fish_spec,
     run_fish_study,
 )
@@ -51,7 +53,7 @@ REQUIRED_KEYS = {
     "rmse_position_after_100s_m", "rmse_position_after_settle_m", "max_position_error_m",
     "final_param_rel_error", "diverged", "cycle_ms_median",
     "speed_max_m_s", "amplitude_mean_deg", "bias_abs_mean_deg", "input_mapped_fraction",
-    "lost_circle",
+    "no_input_fraction", "lost_circle",
 }
 FIGURES = ("fig5_paths_sac2", "fig5_paths_mixed_seed0_sac2", "fig6_parameter_errors_sac2",
            "controls_sac2", "position_errors_sac2", "tail_inputs_sac2")
@@ -71,6 +73,8 @@ def test_quick_study_writes_complete_files(quick_study):
         out, summary, files=("oracle_starts.json",), figures=FIGURES, n_runs=1 + 2 * 2 * len(ZETAS),
         oracle_samples=301,
     )
+    # the lost runs are told apart by whether SAC stopped acting
+    assert "coast: the tail gets no input in at least 90%" in (out / "summary.md").read_text()
 
 
 def test_quick_metrics_are_well_formed(quick_study):
@@ -91,6 +95,7 @@ def test_quick_metrics_are_well_formed(quick_study):
         assert 0.0 <= r["amplitude_mean_deg"] <= 30.0 + 1e-9
         assert 0.0 <= r["bias_abs_mean_deg"] <= 47.0 + 1e-9
         assert 0.0 <= r["input_mapped_fraction"] <= 1.0
+        assert 0.0 <= r["no_input_fraction"] <= 1.0
     assert {r["seed"] for r in rows if r["variant"] != "oracle"} == {None, 0}
     for r in rows:
         if r["variant"] == "non-adaptive" and r["seed"] is None:
@@ -150,6 +155,32 @@ def test_quick_runs_apply_only_reachable_inputs(quick_study):
 
 
 # ---------------------------------------------------------------------- machinery
+def test_fish_metrics_tell_a_coasting_fish_from_one_that_tracks():
+    """A fish that sits on the reference tracks; one whose tail gets no input in 19 of
+    20 samples while it drifts off has lost the circle and is counted as coasting."""
+    t = np.linspace(0.0, 400.0, 21)
+    on = np.asarray(jax.vmap(fish_reference)(jnp.asarray(t)))
+    control = np.zeros((t.size - 1, 2))
+    control[0] = (0.01, -0.004)
+
+    def result(state):
+        return SimulationResult(
+            time=t, state=state, control=control, reference=on,
+            running_cost=np.zeros(t.size), cost_to_date=np.zeros(t.size),
+            cycle_time=np.full(t.size - 1, 1e-3), state_names=tuple("xyzuvw"),
+            input_names=("w1", "w2"),
+        )
+
+    tracking = fish_metrics(result(on))
+    assert tracking["no_input_fraction"] == pytest.approx(19 / 20)
+    assert tracking["lost_circle"] is False
+    drifted = on.copy()
+    drifted[:, 0] += 0.5 * t / t[-1]
+    coasting = fish_metrics(result(drifted))
+    assert coasting["lost_circle"] is True
+    assert coasting["no_input_fraction"] == pytest.approx(19 / 20)
+
+
 def test_fish_plant_feeds_the_fish_only_reachable_inputs():
     plant, model = fish_plant(), fish_model()
     theta = jnp.asarray(plant.params)

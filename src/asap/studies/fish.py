@@ -45,6 +45,7 @@ from asap.simulation import SimulationResult
 from asap.studies.cases import zeta_label
 from asap.studies.controllers import default_estimator
 from asap.studies.figures import focus
+from asap.studies.metrics import position_error
 from asap.studies.report import find_run, fmt, rmse_table, select
 from asap.studies.runner import run_study
 from asap.studies.settings import (
@@ -96,6 +97,9 @@ MUCH_BETTER = 2.0
 TRACKING_BOUND = 0.1
 """m: a run whose RMSE over the second lap exceeds this has lost the circle (a fifth of
 the radius; the oracle's is below 0.01 m)."""
+COASTING = 0.9
+"""A lost run whose tail gets no input in at least this fraction of its samples is
+reported as coasting: SAC has stopped acting, rather than steering the fish wrong."""
 ORACLE_STARTS: tuple[tuple[str, tuple[float, ...]], ...] = (
     ("no initial turn", (0.0, 0.0, 0.0, SPEED, 0.0, 0.0)),
     ("at rest", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
@@ -331,7 +335,8 @@ def _tail_deg(w: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def fish_metrics(result: SimulationResult) -> dict[str, Any]:
-    """Speed, the tail's amplitude and bias, and how often the input map acted."""
+    """Speed, the tail's amplitude and bias, how often the input map acted and how often
+    the tail got no input at all (``no_input_fraction``: the fish coasts)."""
     v = np.hypot(result.state[:, 3], result.state[:, 4])
     amplitude, bias = (np.asarray(a) for a in _tail_deg(jnp.asarray(result.control)))
     requested = result.info.get("requested_control")
@@ -339,7 +344,7 @@ def fish_metrics(result: SimulationResult) -> dict[str, Any]:
         float(np.mean(np.any(np.abs(requested - result.control) > 1e-12, axis=1)))
         if requested is not None else 0.0
     )
-    err = np.hypot(*(result.state[:, :2] - result.reference[:, :2]).T)
+    err = position_error(result, (0, 1))
     late = result.time >= min(SETTLE_TIME, 0.5 * float(result.time[-1]))
     lap2 = float(np.sqrt(np.mean(err[late] ** 2)))
     return {
@@ -349,6 +354,7 @@ def fish_metrics(result: SimulationResult) -> dict[str, Any]:
         "amplitude_max_deg": float(np.max(amplitude)),
         "bias_abs_mean_deg": float(np.mean(np.abs(bias))),
         "input_mapped_fraction": mapped,
+        "no_input_fraction": float(np.mean(np.all(result.control == 0.0, axis=1))),
         "lost_circle": bool(lap2 > TRACKING_BOUND),
     }
 
@@ -444,10 +450,13 @@ def discussion(rows: list[dict], config: StudyConfig) -> str:
                 for z in config.cases.zetas
             )
             fast = sum(1 for r in lost if r["speed_max_m_s"] > 3.0 * SPEED)
+            coast = sum(1 for r in lost if r["no_input_fraction"] >= COASTING)
             lines.append(
                 f"{variant.capitalize()}: {len(lost)} of {len(runs)} runs lose the circle "
                 f"(RMSE over the second lap above {TRACKING_BOUND:g} m; per zeta {by_zeta}); "
-                f"{fast} of those swim faster than 3 x the reference's speed at some point."
+                f"{fast} of those swim faster than 3 x the reference's speed at some point, "
+                f"and {coast} coast: the tail gets no input in at least {COASTING:.0%} of "
+                "their samples."
             )
         for zeta in config.cases.zetas:
             a = find_run(rows, c, "adaptive", zeta, pattern="uniform")
