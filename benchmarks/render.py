@@ -275,6 +275,49 @@ def estimator_comparison(studies: tuple[str, ...] = tuple(ESTIMATOR_STUDIES)) ->
     return "\n".join(lines)
 
 
+def run_label(run: dict) -> str:
+    """A study run's name in a table: its variant, error and pattern (``seed`` of mixed and
+    unknown starts)."""
+    if run["pattern"] == "unknown":
+        return f"{run['variant']}, unknown, seed {run['seed']}"
+    where = "uniform" if run["pattern"] == "uniform" else f"mixed, seed {run['seed']}"
+    return f"{run['variant']}, {pct(run['zeta'])} {where}"
+
+
+def fish_lost() -> str:
+    """Every adaptive fish run that loses the circle, with both estimators, and the oracle's
+    lost starts: how long the tail gets no input, and how fast the fish swims."""
+    body, machines = [], []
+    for label, folder in (("paper", "fish"), ("scaled", "fish-scaled")):
+        rows = [r for r in study_rows(folder) if r["controller"] == "sac2"]
+        speed = find(rows, "oracle")["speed_mean_m_s"]
+        for r in rows:
+            if r["variant"] == "adaptive" and lost(r):
+                body.append([label, run_label(r), num(r["rmse_position_after_settle_m"]),
+                             f"{100 * r['no_input_fraction']:.0f} %",
+                             f"{r['speed_max_m_s'] / speed:.1f}"])
+        machines.append((load(f"{folder}/timing.json")["machine_at_start"],
+                         "asap reproduce fish" + ("" if label == "paper" else
+                                                  " --estimator scaled")))
+    for r in load("fish/oracle_starts.json"):
+        if lost(r):
+            body.append(["(none)", f"oracle, {r['start']}",
+                         num(r["rmse_position_after_settle_m"]),
+                         f"{100 * r['no_input_fraction']:.0f} %",
+                         f"{r['speed_max_m_s'] / speed:.1f}"])
+    # the non-adaptive runs do not depend on the estimator: the paper's study's
+    other = [r for r in study_rows("fish") if r["variant"] == "non-adaptive" and lost(r)]
+    coasting = sum(r["no_input_fraction"] >= 0.9 for r in other)
+    head = ["estimator", "adaptive run", "second-lap RMSE, m", "samples with no input",
+            "top speed / oracle's mean speed"]
+    return "\n".join([
+        table(head, body), "",
+        f"Of the {len(other)} non-adaptive runs that lose the circle, {coasting} get no input "
+        "in at least 90 % of their samples.", "",
+        *(provenance(m, f"`{c}`") for m, c in machines),
+    ])
+
+
 def fish_basin() -> str:
     """For each lost fish run, the oracle restarted from the states the run passed through:
     from when on the run was lost, whatever the estimator learns after."""
@@ -566,6 +609,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "glider-estimators": lambda: estimator_comparison(("glider", "glider-rate-limited")),
     "fish-estimators": lambda: estimator_comparison(("fish",)),
     "fish-basin": fish_basin,
+    "fish-lost": fish_lost,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,
