@@ -24,6 +24,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from asap.studies.fish import COASTING
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 MARKER = re.compile(
@@ -287,33 +289,32 @@ def run_label(run: dict) -> str:
 def fish_lost() -> str:
     """Every adaptive fish run that loses the circle, with both estimators, and the oracle's
     lost starts: how long the tail gets no input, and how fast the fish swims."""
+    # the oracle does not depend on the estimator: the paper's study's, as its starts are
+    speed = find(study_rows("fish"), "oracle")["speed_mean_m_s"]
+
+    def row(estimator: str, name: str, run: dict) -> list[str]:
+        return [estimator, name, num(run["rmse_position_after_settle_m"]),
+                f"{100 * run['no_input_fraction']:.0f} %",
+                f"{run['speed_max_m_s'] / speed:.1f}"]
+
     body, machines = [], []
     for label, folder in (("paper", "fish"), ("scaled", "fish-scaled")):
-        rows = [r for r in study_rows(folder) if r["controller"] == "sac2"]
-        speed = find(rows, "oracle")["speed_mean_m_s"]
-        for r in rows:
-            if r["variant"] == "adaptive" and lost(r):
-                body.append([label, run_label(r), num(r["rmse_position_after_settle_m"]),
-                             f"{100 * r['no_input_fraction']:.0f} %",
-                             f"{r['speed_max_m_s'] / speed:.1f}"])
+        body += [row(label, run_label(r), r) for r in study_rows(folder)
+                 if r["controller"] == "sac2" and r["variant"] == "adaptive" and lost(r)]
         machines.append((load(f"{folder}/timing.json")["machine_at_start"],
                          "asap reproduce fish" + ("" if label == "paper" else
                                                   " --estimator scaled")))
-    for r in load("fish/oracle_starts.json"):
-        if lost(r):
-            body.append(["(none)", f"oracle, {r['start']}",
-                         num(r["rmse_position_after_settle_m"]),
-                         f"{100 * r['no_input_fraction']:.0f} %",
-                         f"{r['speed_max_m_s'] / speed:.1f}"])
-    # the non-adaptive runs do not depend on the estimator: the paper's study's
+    body += [row("(none)", f"oracle, {r['start']}", r)
+             for r in load("fish/oracle_starts.json") if lost(r)]
+    # the non-adaptive runs do not depend on the estimator either
     other = [r for r in study_rows("fish") if r["variant"] == "non-adaptive" and lost(r)]
-    coasting = sum(r["no_input_fraction"] >= 0.9 for r in other)
+    coasting = sum(r["no_input_fraction"] >= COASTING for r in other)
     head = ["estimator", "adaptive run", "second-lap RMSE, m", "samples with no input",
             "top speed / oracle's mean speed"]
     return "\n".join([
         table(head, body), "",
         f"Of the {len(other)} non-adaptive runs that lose the circle, {coasting} get no input "
-        "in at least 90 % of their samples.", "",
+        f"in at least {100 * COASTING:.0f} % of their samples.", "",
         *(provenance(m, f"`{c}`") for m, c in machines),
     ])
 
