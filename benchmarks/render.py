@@ -232,14 +232,21 @@ ESTIMATOR_STUDIES = {
 """The results folders that have a scaled twin (``FOLDER-scaled``): their label in the
 tables and the command that writes them."""
 
+VARIANTS = (("paper", "paper", ""), ("scaled", "paper", "-scaled"),
+            ("paper", "heading", "-heading"), ("scaled", "heading", "-heading-scaled"))
+"""Each row of a study in the estimator comparison: the estimator, SAC's cost, and the
+suffix of its results folder (rows whose folder is missing are left out)."""
+
 
 def estimator_comparison(studies: tuple[str, ...] = tuple(ESTIMATOR_STUDIES)) -> str:
     """The paper's estimator against the scaled one, in ``studies`` (keys of
-    ``ESTIMATOR_STUDIES``), by the targets of adaptation that never makes tracking worse."""
+    ``ESTIMATOR_STUDIES``), each with the paper's cost and, where measured, the heading cost
+    (`VARIANTS`), by the targets of adaptation that never makes tracking worse."""
     body, machines = [], []
     for study in studies:
         name, command = ESTIMATOR_STUDIES[study]
-        for label, folder in (("paper", study), ("scaled", f"{study}-scaled")):
+        for label, cost, suffix in VARIANTS:
+            folder = study + suffix
             if not (RESULTS / folder / "metrics.json").is_file():
                 continue
             rows = [r for r in study_rows(folder) if r["controller"] == "sac2"]
@@ -261,14 +268,16 @@ def estimator_comparison(studies: tuple[str, ...] = tuple(ESTIMATOR_STUDIES)) ->
             within, better, draws = unknown_verdicts(
                 [r for r in rows if r["pattern"] == "unknown"], oracle)
             body.append([
-                name, label, f"{lost_runs} of {len(adaptive)}", f"{cells - worse} of {cells}",
+                name, label, cost, f"{lost_runs} of {len(adaptive)}",
+                f"{cells - worse} of {cells}",
                 f"{sum(v <= 1.5 * oracle for v in half)} of {len(half)}",
                 f"{num(start)} -> {num(end)}",
                 f"{within} of {draws}", f"{better} of {draws}",
             ])
             machines.append((load(f"{folder}/timing.json")["machine_at_start"],
-                             command + ("" if label == "paper" else " --estimator scaled")))
-    head = ["study", "estimator", "adaptive runs lost", "adaptive ≤ non-adaptive "
+                             command + ("" if label == "paper" else " --estimator scaled")
+                             + ("" if cost == "paper" else f" --cost {cost}")))
+    head = ["study", "estimator", "SAC's cost", "adaptive runs lost", "adaptive ≤ non-adaptive "
             "(uniform and mixed median, per zeta)", "mixed ±50 % within 1.5 × oracle",
             "parameter error, median: start -> end", "unknown: within 2 × oracle",
             "unknown: better than non-adaptive"]

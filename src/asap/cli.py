@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from asap.bench import format_report, run_bench
 from asap.compilation import DEFAULT_CACHE_DIR, backend_started, configure_cpu
 from asap.identification import identify_fish
+from asap.studies import fish
 from asap.studies.registry import STUDIES, get_study
 from asap.studies.settings import ESTIMATORS
 from asap.sweep import run_sweep, summary_text
@@ -30,6 +31,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         "rate_limits": args.rate_limits,
         "configuration": args.configuration,
         "estimator": args.estimator,
+        "cost": args.cost,
     }
     refused = [name for name, value in given.items() if value is not None
                and name not in study.options]
@@ -137,6 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--estimator", default=None, choices=sorted(ESTIMATORS),
         help="glider, fish: the estimator (default: the paper's RLS; scaled: in the "
         "parameters relative to their initial estimates)",
+    )
+    rep.add_argument(
+        "--cost", default=None, choices=list(fish.COSTS),
+        help="fish: SAC's cost (default: the paper's, on the positions; heading: with a "
+        "terminal term on the heading as well)",
     )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)

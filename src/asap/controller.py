@@ -676,8 +676,17 @@ class SAC(RealtimeMixin):
                                 applied)
         return state._replace(last_control=applied, planned=planned, committed=committed)
 
+    def observed(self, state: ControllerState, t, x) -> ControllerState:
+        """The state with the cost's weights after the measurement ``(t, x)``
+        ([`Cost.observe`][asap.cost.Cost.observe]; unchanged for most costs)."""
+        weights = state.weights
+        return state._replace(
+            weights=weights._replace(cost=self.cost.observe(weights.cost, t, x))
+        )
+
     def cycle(self, state: ControllerState, t, x) -> tuple[ControllerState, jax.Array, CycleInfo]:
         """One pure, jittable controller cycle: ``(state, t, x) -> (state, u, info)``."""
+        state = self.observed(state, t, x)
         plan = self._plan_impl(state.theta, t, x, state.planned, state.weights, state.committed)
         state = self.advance(state, plan)
         u = plan.applied_control
@@ -752,7 +761,8 @@ class SAC(RealtimeMixin):
             controls = jnp.broadcast_to(u1, state.planned.shape)
         # a constant nominal given here holds everywhere (a feedback nominal included)
         held = state.committed if nominal is None else jnp.ones_like(state.committed)
-        return self._plan(theta, t, x, controls, state.weights, held)
+        weights = self.observed(state, t, x).weights
+        return self._plan(theta, t, x, controls, weights, held)
 
     def step(self, t: float, x) -> np.ndarray:
         """The control to hold over ``[t, t + ts]`` from the measured state ``x``.
@@ -782,12 +792,13 @@ class SAC(RealtimeMixin):
                 raise TypeError("only a QuadraticTrackingCost has weights to set; the "
                                 f"cost is a {type(cost).__name__}")
             cost = cost.replace_weights(Q=Q, P=P, control_weight=control_weight)
+        changed = cost is not self.cost
         self.R, self.cost = R_new, cost
         state = self._state
         if state is not None:
-            self._state = state._replace(
-                weights=SACWeights(jnp.asarray(R_new), cost.weights())
-            )
+            # a cost left as it was keeps what it has observed (Cost.observe)
+            kept = cost.weights() if changed else state.weights.cost
+            self._state = state._replace(weights=SACWeights(jnp.asarray(R_new), kept))
 
     def set_params(self, theta) -> None:
         """Set the model parameters used from the next cycle on (e.g. new estimates)."""

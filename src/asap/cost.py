@@ -156,6 +156,17 @@ class Cost:
         them; traced values allowed, nothing is checked)."""
         return self
 
+    def observe(self, weights, t: jax.Array, x: jax.Array):
+        """The weights after the state ``x`` measured at time ``t`` (pure, jittable).
+
+        A controller calls it once per cycle, before it plans. A cost whose reference
+        follows a measured signal, such as a vehicle's filtered sideslip, keeps that
+        signal in its weights and updates it here, so that it travels with the
+        controller's state and a new measurement compiles nothing. By default the
+        weights are left as they are.
+        """
+        return weights
+
     def check(self, n_states: int, n_inputs: int | None = None) -> None:
         """Check that the cost maps an ``(n,)`` state, a time (and an ``(m,)`` control, if
         it reads one) to a floating-point scalar."""

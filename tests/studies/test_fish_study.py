@@ -276,3 +276,27 @@ def test_cli_offers_the_fish_study(tmp_path, capsys):
     assert args.study == "fish" and args.quick
     assert main(["reproduce", "fish", "--out", str(tmp_path), "--rate-limits", "1", "1"]) == 2
     assert "--rate-limits does not apply to the fish study" in capsys.readouterr().err
+
+
+def test_the_heading_cost_brings_the_oracle_back_from_inside_the_circle():
+    """From 5 cm inside the circle the oracle with the paper's cost coasts off (its
+    second lap is 2.3 m off the reference); with the terminal heading term it rejoins."""
+    from asap.studies.cases import Case
+    from asap.studies.fish import SETTLE_TIME, TRACKING_BOUND
+    from asap.studies.metrics import position_error
+    from asap.studies.runner import run_order
+
+    spec = fish_spec(oracle_starts=False, cost="heading")
+    x0 = np.asarray(dict(ORACLE_STARTS)["5 cm inside"])
+    case = Case("oracle", 0.0, None, spec.theta_star.copy(), start="5 cm inside", x0=x0)
+    result = run_order(spec, fish_config(), 2, [case]).results[0]
+    error = np.asarray(position_error(result, spec.position))
+    second_lap = np.asarray(result.time) >= SETTLE_TIME
+    assert np.sqrt(np.mean(error[second_lap] ** 2)) < TRACKING_BOUND
+
+
+def test_an_unknown_fish_cost_is_refused(tmp_path, capsys):
+    with pytest.raises(ValueError, match="cost must be one of"):
+        fish_spec(cost="speed")
+    assert main(["reproduce", "glider", "--out", str(tmp_path), "--cost", "heading"]) == 2
+    assert "--cost does not apply to the glider study" in capsys.readouterr().err

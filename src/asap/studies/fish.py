@@ -40,6 +40,7 @@ import numpy as np
 from asap.compilation import DEFAULT_CACHE_DIR
 from asap.cost import QuadraticTrackingCost
 from asap.estimation import OnlineEstimator
+from asap.heading import HeadingCost
 from asap.plotting import pyplot, save_figure
 from asap.simulation import SimulationResult
 from asap.studies.cases import zeta_label
@@ -90,6 +91,18 @@ R_SCALE = 10.0
 R_DIAG = (R_SCALE / _W_UPPER[0] ** 2, R_SCALE / _W_UPPER[1] ** 2)
 """``R = 10 diag(1 / w1_max^2, 1 / w2_max^2)``: each input weighted by its range."""
 NOMINAL = "last"
+COSTS = ("paper", "heading")
+"""SAC's cost in the study: ``"paper"``, the paper's ``J_1`` on the positions alone
+([`fish_cost`][asap.studies.fish.fish_cost]); ``"heading"``, with a terminal heading term
+as well ([`fish_heading_cost`][asap.studies.fish.fish_heading_cost])."""
+HEADING_WEIGHT = 300.0
+"""rad^-2: the weight of the ``"heading"`` cost's terminal heading term, P_J's position
+weight times (0.55 m)^2: a heading error at the horizon's end weighs as the position error
+it grows into over the 0.55 m the reference swims in 31 s. Chosen on the oracle alone, as
+the smallest of 30, 100, 300, 1000 and 3000 that tracks from the most of its eight starts
+(see `CHOICES_HEADING`)."""
+SIDESLIP_WINDOW = HORIZON
+"""s: the window over which the ``"heading"`` cost averages the measured sideslip."""
 QUICK_DURATION = 60.0
 QUICK_SEEDS = 1
 MUCH_BETTER = 2.0
@@ -178,6 +191,24 @@ CHOICES = f"""\
 - **Lost the circle**: RMSE over the second lap above {TRACKING_BOUND:g} m (a fifth of
   the radius). **Diverged**: stopped on a non-finite value or a position error above 5 m.
 """
+CHOICES_HEADING = f"""\
+- **This run's cost is `"heading"`, not the paper's** (`asap reproduce fish --cost
+  heading`): J_1 with a terminal term 1/2 w wrap(psi - (chi_r - beta))^2 on the heading
+  (`asap.heading.HeadingCost`), w = {HEADING_WEIGHT:g}. chi_r = 2 pi t / 180 is the
+  circle's course and beta the fish's sideslip, the angle of its body-frame velocity
+  (v1, v2) low-passed over {SIDESLIP_WINDOW:g} s: on the circle the fish moves about
+  0.13 rad off its heading, and the course alone as the heading's reference would pull
+  it off the circle by that much. The positions' terms are the paper's. Why: with them
+  alone the cost cannot tell a fish that ends the horizon heading along the circle from
+  one that ends it heading away, and a fish that is heading away does not get back
+  within 10 s. **Measured on the oracle only**, from its eight starts, w = 0 (the
+  paper's), 30, 100, 300, 1000, 3000: 4, 4, 5, 6, 6, 6 starts tracked; RMSE on the
+  reference 0.0109, 0.0106, 0.0106, 0.0116, 0.0163, 0.0262 m over the run. 300 is the
+  smallest weight that tracks from six (from 5 cm inside and from +0.3 rad of heading as
+  well); 10 cm behind and 40 % too fast stay lost, since the fish cannot slow down and
+  keep its turn.
+"""
+
 
 
 # ---------------------------------------------------------------------- the model
@@ -193,6 +224,23 @@ def fish_reference(t: jnp.ndarray) -> jnp.ndarray:
 def fish_cost() -> QuadraticTrackingCost:
     """``J_1`` of the paper, with ``Q_J`` and ``P_J`` on the two positions."""
     return QuadraticTrackingCost(np.diag(Q_DIAG), np.diag(P_DIAG), fish_reference)
+
+
+def fish_course(t: jnp.ndarray) -> jnp.ndarray:
+    """The direction the reference moves in, ``2 pi t / 180`` (rad, unwrapped)."""
+    return 2.0 * jnp.pi * t / LAP
+
+
+def fish_heading_cost(
+    weight: float = HEADING_WEIGHT, window: float = SIDESLIP_WINDOW
+) -> HeadingCost:
+    """``J_1`` with a terminal heading term (the ``"heading"`` cost,
+    [`HeadingCost`][asap.heading.HeadingCost]): at the horizon's end the fish's heading
+    is charged against the circle's course minus the fish's measured sideslip, averaged
+    over ``window`` seconds."""
+    return HeadingCost(
+        fish_cost(), fish_course, weight, heading=2, velocity=(3, 4), window=window
+    )
 
 
 def fish_model(params=None, omega_a: float = OMEGA_A) -> System:
@@ -278,16 +326,22 @@ def fish_config(
     )
 
 
-def fish_spec(*, oracle_starts: bool = True, input_priority: str = INPUT_PRIORITY) -> StudySpec:
+def fish_spec(
+    *, oracle_starts: bool = True, input_priority: str = INPUT_PRIORITY, cost: str = "paper"
+) -> StudySpec:
     """The fish, its cost, the input map, labels and the discussion of the results.
 
     ``oracle_starts``: also run the oracle from [`ORACLE_STARTS`][asap.studies.fish.ORACLE_STARTS]
     (same batch). ``input_priority``: what the tail keeps of an unreachable command, ``"w1"`` (the
     study's choice, thrust) or ``"w2"`` (the turn; to reproduce the comparison of
     `CHOICES`, e.g. ``run_study(fish_spec(input_priority="w2"), fish_config(),
-    out)``).
+    out)``). ``cost``: SAC's cost, one of [`COSTS`][asap.studies.fish.COSTS].
     """
+    if cost not in COSTS:
+        raise ValueError(f"cost must be one of {COSTS}, got {cost!r}")
     choices = CHOICES
+    if cost == "heading":
+        choices = CHOICES_HEADING + choices
     if input_priority != INPUT_PRIORITY:
         choices = (
             f"- **This run maps unreachable commands with priority={input_priority!r}, not "
@@ -297,7 +351,7 @@ def fish_spec(*, oracle_starts: bool = True, input_priority: str = INPUT_PRIORIT
     return StudySpec(
         name="fish",
         plant=fish_plant(input_priority=input_priority),
-        cost=fish_cost(),
+        cost=fish_heading_cost() if cost == "heading" else fish_cost(),
         position=(0, 1),
         position_labels=("x (m)", "y (m)"),
         invert_vertical=False,
@@ -560,6 +614,7 @@ def run_fish_study(
     save_runs: bool = True,
     cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
     estimator: str = "paper",
+    cost: str = "paper",
     **overrides: Any,
 ) -> dict[str, Any]:
     """Run the fish study (Fig. 5 and 6) and write its results into ``out_dir``.
@@ -593,6 +648,8 @@ def run_fish_study(
     estimator:
         The named estimator configuration
         ([`ESTIMATORS`][asap.studies.settings.ESTIMATORS]): ``"paper"`` or ``"scaled"``.
+    cost:
+        SAC's cost ([`COSTS`][asap.studies.fish.COSTS]): ``"paper"`` or ``"heading"``.
     cache_dir:
         Folder of JAX's persistent compilation cache; ``None`` compiles afresh.
     **overrides:
@@ -617,17 +674,24 @@ def run_fish_study(
         command += ["--orders", *map(str, orders)]
     if estimator != "paper":
         command += ["--estimator", estimator]
+    if cost != "paper":
+        command += ["--cost", cost]
+    spec = fish_spec(oracle_starts=oracle_starts, cost=cost)  # refuses an unknown cost now
     return run_study(
-        fish_spec(oracle_starts=oracle_starts), config, out_dir, progress=progress,
+        spec, config, out_dir, progress=progress,
         command=shlex.join(command), save_runs=save_runs, cache_dir=cache_dir,
     )
 
 
 __all__ = [
     "CHOICES",
+    "CHOICES_HEADING",
+    "COSTS",
     "ORACLE_STARTS",
     "fish_config",
     "fish_cost",
+    "fish_course",
+    "fish_heading_cost",
     "fish_estimator",
     "fish_input_map",
     "fish_model",

@@ -38,7 +38,7 @@ class Study:
     returns its summary (with ``markdown``, the text of ``summary.md``)."""
     options: tuple[str, ...]
     """The options ``run`` takes beyond ``progress``: a subset of ``quick``, ``seeds``,
-    ``orders``, ``rate_limits``, ``configuration`` and ``estimator``."""
+    ``orders``, ``rate_limits``, ``configuration``, ``estimator`` and ``cost``."""
     config: Callable[..., StudyConfig] | None = None
     """The configuration factory of a parameter-error study (``None`` otherwise)."""
     spec: Callable[[], StudySpec] | None = None
@@ -76,7 +76,7 @@ STUDIES: dict[str, Study] = {
             "fish",
             "the tail-actuated robotic fish, the paper's Figs. 5 and 6",
             fish.run_fish_study,
-            options=("quick", "seeds", "orders", "estimator"),
+            options=("quick", "seeds", "orders", "estimator", "cost"),
             config=fish.fish_config,
             spec=fish.fish_spec,
         ),
