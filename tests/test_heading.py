@@ -143,3 +143,21 @@ def test_bad_heading_costs_are_refused_with_the_argument_named():
                        heading=2, velocity=(3, 4), window=1.0)
     with pytest.raises(ValueError, match="reads state 4, but the system has 3 states"):
         asap.SAC(small, cost, 1.0, 0.1)
+
+
+def test_a_heading_cost_behind_slow_actuators_still_observes_the_vehicle():
+    """Lifted onto a model with actuator states, the cost reads the vehicle's part of the
+    state and keeps its filter in the controller's state."""
+    from asap.actuators import with_actuators
+
+    system = asap.System(unicycle, 6, 2, {"drag": 0.5, "sway_drag": 2.0},
+                         input_bounds=([0.0, -1.0], [2.0, 1.0]))
+    actuated = with_actuators(system, rate_limits=[1.0, 1.0])
+    lifted = actuated.lift_cost(heading_cost())
+    sac = asap.SAC(actuated, lifted, 2.0, 0.1, R=np.eye(2))
+    x = jnp.concatenate([state(v1=0.6, v2=-0.1), jnp.array([0.3, 0.0])])
+    s1, _, _ = sac.cycle(sac.init_state(), jnp.asarray(0.0), x)
+    np.testing.assert_allclose(s1.weights.cost[0], [0.6, -0.1])
+    moved = lifted.with_weights(s1.weights.cost)
+    assert float(moved.terminal_cost(x, 0.0)) == pytest.approx(
+        float(heading_cost().with_weights(s1.weights.cost).terminal_cost(x[:6], 0.0)))

@@ -297,7 +297,19 @@ class ActuatedCost(Cost):
 
         super().__init__(running, terminal)
         object.__setattr__(self, "base", cost)
+        object.__setattr__(self, "system", system)
         object.__setattr__(self, "_extra", len(system.slow_inputs))
+
+    # the model's cost keeps its weights and what it observes (Cost.observe) on the
+    # model's part of the state
+    def weights(self):
+        return self.base.weights()
+
+    def with_weights(self, weights) -> ActuatedCost:
+        return ActuatedCost(self.system, self.base.with_weights(weights))
+
+    def observe(self, weights, t, x):
+        return self.base.observe(weights, t, x[: self.system.base.n_states])
 
     def reference(self, t: jax.Array) -> jax.Array | None:
         ref = self.base.reference(t)
