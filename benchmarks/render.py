@@ -355,6 +355,32 @@ def fish_basin() -> str:
     ])
 
 
+def fish_heading_weights() -> str:
+    """The fish's oracle from its eight starts against the weight of the heading cost:
+    how many starts it tracks from, its RMSE from the reference's start, the starts lost."""
+    data = load("fish-heading/weights.json")
+    by_weight: dict[float, list[dict]] = {}
+    for r in data["runs"]:
+        by_weight.setdefault(r["weight"], []).append(r)
+    body = []
+    for weight, rows in by_weight.items():
+        home = rows[0]  # the reference's own start comes first
+        lost_starts = [r["start"] for r in rows if r["lost_circle"]]
+        body.append([
+            "0 (the paper's cost)" if weight == 0.0 else f"{weight:g}",
+            f"{len(rows) - len(lost_starts)} of {len(rows)}", num(home["rmse_position_m"], 4),
+            num(home["second_lap_rmse_m"]), ", ".join(lost_starts) or "none",
+        ])
+    head = ["heading weight w", "starts tracked", "on the reference: RMSE over the run",
+            "over the second lap", "starts lost"]
+    return "\n".join([
+        "The oracle (true parameters) of the fish study from its eight starts, 360 s, position "
+        f"RMSE in m (lost: above {data['tracking_bound_m']:g} m over the second lap):", "",
+        table(head, body), "",
+        provenance(data["machine"], f"`{data['command']}`"),
+    ])
+
+
 def cart_pendulum_table() -> str:
     data = load("cart-pendulum/metrics.json")
     body = []
@@ -620,6 +646,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "fish-estimators": lambda: estimator_comparison(("fish",)),
     "fish-basin": fish_basin,
     "fish-lost": fish_lost,
+    "fish-heading-weights": fish_heading_weights,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,

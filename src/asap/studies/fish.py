@@ -171,7 +171,8 @@ CHOICES = f"""\
   (coast) tracks from the same four starts (0.010 m on the reference).
 - **Cost: the paper's Q_J and P_J**, positions only. A speed term (v1 against the
   reference's speed) tracked from the same four starts with weight 1e5 (0.012 m) and
-  from one with 1e6 (0.032 m on the reference), so it was left out.
+  from one with 1e6 (0.032 m on the reference), so it was left out. A terminal term on
+  the heading is the study's other cost, `--cost heading` (`CHOICES_HEADING`).
 - **Initial state** x0 = (0, 0, 0, {SPEED:.4f} m/s, 0, {YAW_RATE:.4f} rad/s): on the
   reference, heading along it at its speed and turning rate, as the glider study starts
   on its reference at its speed.
