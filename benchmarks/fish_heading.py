@@ -49,14 +49,13 @@ def main() -> None:
         runs = run_order(spec, config, 2, cases)
         for case, result in zip(runs.cases, runs.results, strict=True):
             lap = second_lap_rmse(result)
-            u = np.asarray(result.control)
             rows.append({
                 "weight": weight,
                 "start": case.start,
                 "rmse_position_m": float(np.sqrt(np.mean(position_error(result, (0, 1)) ** 2))),
                 "second_lap_rmse_m": lap,
                 "lost_circle": bool(lap > fish.TRACKING_BOUND),
-                "no_input_fraction": float(np.mean(np.all(u == 0.0, axis=1))),
+                "no_input_fraction": fish.fish_metrics(result)["no_input_fraction"],
             })
             print(f"w={weight:6g}  {case.start:18s} second lap {lap:.4f} m"
                   + ("  lost" if lap > fish.TRACKING_BOUND else ""))

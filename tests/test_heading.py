@@ -161,3 +161,23 @@ def test_a_heading_cost_behind_slow_actuators_still_observes_the_vehicle():
     moved = lifted.with_weights(s1.weights.cost)
     assert float(moved.terminal_cost(x, 0.0)) == pytest.approx(
         float(heading_cost().with_weights(s1.weights.cost).terminal_cost(x[:6], 0.0)))
+
+
+def test_the_adaptive_loop_keeps_the_filter_when_r_changes():
+    from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
+
+    system = asap.System(unicycle, 6, 2, {"drag": 0.5, "sway_drag": 2.0},
+                         input_bounds=([0.0, -1.0], [2.0, 1.0]))
+    cost = HeadingCost(
+        QuadraticTrackingCost([1.0, 1.0, 0, 0, 0, 0], [2.0, 2.0, 0, 0, 0, 0],
+                              lambda t: jnp.array([t, 0.0, 0.0, 0.0, 0.0, 0.0])),
+        course, WEIGHT, heading=2, velocity=(3, 4), window=WINDOW)
+    lp = LinearParameterisation(system)
+    loop = asap.AdaptiveSAC(asap.SAC(system, cost, 2.0, 0.1, R=np.eye(2)),
+                            OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e2), ts=0.1))
+    loop.step(0.0, np.asarray(state(v1=0.6, v2=-0.1)))
+    observed = loop._state.controller.weights.cost
+    np.testing.assert_allclose(observed[0], [0.6, -0.1])
+    loop.set_weights(R=2.0 * np.eye(2))
+    np.testing.assert_array_equal(loop._state.controller.weights.cost[0], observed[0])
+    np.testing.assert_allclose(loop._state.controller.weights.R, 2.0 * np.eye(2))

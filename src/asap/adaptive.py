@@ -170,12 +170,12 @@ class AdaptiveSAC(RealtimeMixin):
     def set_weights(self, R=None, Q=None, P=None, control_weight=None) -> None:
         """Change SAC's weights from the next cycle on without compiling
         ([`SAC.set_weights`][asap.controller.SAC.set_weights]); the estimation goes on."""
-        changed = Q is not None or P is not None or control_weight is not None
+        cost = self.controller.cost
         self.controller.set_weights(R=R, Q=Q, P=P, control_weight=control_weight)
         state = self._state
         if state is not None:
             weights = self.controller.init_state().weights
-            if not changed:  # the cost keeps what it has observed (Cost.observe)
+            if self.controller.cost is cost:  # as SAC: it keeps what it has observed
                 weights = weights._replace(cost=state.controller.weights.cost)
             self._state = state._replace(controller=state.controller._replace(weights=weights))
 

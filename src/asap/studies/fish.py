@@ -211,7 +211,6 @@ CHOICES_HEADING = f"""\
 """
 
 
-
 # ---------------------------------------------------------------------- the model
 def fish_reference(t: jnp.ndarray) -> jnp.ndarray:
     """``x*(t) = (0.5 sin(2 pi t / 180), 0.5 (1 - cos(2 pi t / 180)), 0, 0, 0, 0)``."""
