@@ -21,11 +21,14 @@ import asap
 from asap.cli import build_parser, main
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.simulation import SimulationResult
+from asap.studies.cases import Case
 from asap.studies.controllers import make_sac
 from asap.studies.fish import (
     LAP,
     ORACLE_STARTS,
+    SETTLE_TIME,
     SPEED,
+    TRACKING_BOUND,
     ZETAS,
     fish_config,
     fish_input_map,
@@ -36,6 +39,8 @@ from asap.studies.fish import (
     fish_spec,
     run_fish_study,
 )
+from asap.studies.metrics import position_error
+from asap.studies.runner import run_order
 from asap.studies.spec import StudySpec
 
 rf = importlib.import_module("asap.models.robotic_fish")
@@ -281,11 +286,6 @@ def test_cli_offers_the_fish_study(tmp_path, capsys):
 def test_the_heading_cost_brings_the_oracle_back_from_inside_the_circle():
     """From 5 cm inside the circle the oracle with the paper's cost coasts off (its
     second lap is 2.3 m off the reference); with the terminal heading term it rejoins."""
-    from asap.studies.cases import Case
-    from asap.studies.fish import SETTLE_TIME, TRACKING_BOUND
-    from asap.studies.metrics import position_error
-    from asap.studies.runner import run_order
-
     spec = fish_spec(oracle_starts=False, cost="heading")
     x0 = np.asarray(dict(ORACLE_STARTS)["5 cm inside"])
     case = Case("oracle", 0.0, None, spec.theta_star.copy(), start="5 cm inside", x0=x0)
