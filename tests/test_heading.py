@@ -156,7 +156,7 @@ def test_a_heading_cost_behind_slow_actuators_still_observes_the_vehicle():
     lifted = actuated.lift_cost(heading_cost())
     sac = asap.SAC(actuated, lifted, 2.0, 0.1, R=np.eye(2))
     x = jnp.concatenate([state(v1=0.6, v2=-0.1), jnp.array([0.3, 0.0])])
-    s1, _, _ = sac.cycle(sac.init_state(), jnp.asarray(0.0), x)
+    s1, _, _ = jax.jit(sac.cycle)(sac.init_state(), jnp.asarray(0.0), x)
     np.testing.assert_allclose(s1.weights.cost[0], [0.6, -0.1])
     moved = lifted.with_weights(s1.weights.cost)
     assert float(moved.terminal_cost(x, 0.0)) == pytest.approx(
