@@ -1,5 +1,6 @@
 """The CasADi/IPOPT NMPC baseline: its model, its closed loop and its argument checks."""
 
+import importlib
 import math
 
 import jax
@@ -7,18 +8,31 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asap.baselines import NMPC, casadi_dynamics, glider_dynamics_casadi, run_nmpc
+from asap.baselines import (
+    NMPC,
+    casadi_dynamics,
+    fish_dynamics_casadi,
+    fish_tail_dynamics_casadi,
+    glider_dynamics_casadi,
+    run_nmpc,
+)
 from asap.cost import Cost, QuadraticTrackingCost
 from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 from asap.models import cart_pendulum, glider, lumped_parameters
 from asap.models.glider import M0_BOUND, glider_dynamics
 from asap.simulation import SimulationResult
+from asap.studies.fish import TS as FISH_TS
+from asap.studies.fish import X0 as FISH_X0
+from asap.studies.fish import fish_cost, fish_model
 from asap.studies.glider import X0, glider_cost
 
 # asap.baselines imports CasADi only when an NMPC is built
 ca = pytest.importorskip("casadi")
 
 TS = 0.1
+FISH_THETA = np.asarray(fish_model().params)
+# the module, not the factory function that asap.models re-exports under its name
+rf = importlib.import_module("asap.models.robotic_fish")
 
 
 @pytest.fixture(scope="module")
@@ -287,3 +301,95 @@ def test_bad_arguments(plant, nmpc):
     with pytest.raises(ValueError, match="substeps"):
         run_nmpc(plant, nmpc, X0, 1.0, substeps=0)
     assert math.isfinite(nmpc.horizon)
+
+
+# ---------------------------------------------------------------------- the fish
+def test_casadi_fish_equals_jax_fish():
+    """Both transcriptions against the JAX model, values and Jacobians, on swimming,
+    turning and sway-only states, at rest, and with inputs in and beyond the tail's
+    range."""
+    rng = np.random.default_rng(5)
+    count = 48
+    speed = rng.uniform(0.0, 0.2, count)
+    slip = rng.uniform(-0.6, 0.6, count)
+    x = np.column_stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
+                         rng.uniform(-3, 3, count), speed * np.cos(slip),
+                         speed * np.sin(slip), rng.uniform(-0.3, 0.3, count)])
+    x[:2, 3:5] = 0.0  # at rest: the frozen speed and sideslip
+    x[2, 3] = 0.0  # sway only
+    tail = np.column_stack([rng.uniform(0.0, 0.6, count), rng.uniform(-0.9, 0.9, count)])
+    theta = np.asarray(FISH_THETA) * rng.uniform(0.4, 1.6, (count, 11))
+    xs, us, th = ca.SX.sym("x", 6), ca.SX.sym("u", 2), ca.SX.sym("t", 11)
+    for casadi_fn, jax_fn in (
+        (fish_dynamics_casadi, lambda a, w, t: rf.fish_dynamics(a, w, t, rf.OMEGA_A_STUDY)),
+        (fish_tail_dynamics_casadi, lambda a, u, t: rf.fish_dynamics(
+            a, rf.virtual_inputs(u[0], u[1]), t, rf.OMEGA_A_STUDY)),
+    ):
+        inputs = tail if casadi_fn is fish_tail_dynamics_casadi else np.asarray(
+            rf.virtual_inputs(tail[:, 0], tail[:, 1]))
+        expr = casadi_fn(xs, us, th)
+        f = ca.Function("f", [xs, us, th], [expr])
+        jac = ca.Function("j", [xs, us, th], [ca.jacobian(expr, ca.vertcat(xs, us))])
+        expected = np.asarray(jax.vmap(jax_fn)(x, inputs, theta))
+        expected_jac = np.asarray(jax.vmap(
+            lambda a, b, c, fn=jax_fn: jnp.concatenate(jax.jacfwd(fn, (0, 1))(a, b, c), 1)
+        )(x, inputs, theta))
+        for i in range(count):
+            got = np.asarray(f(x[i], inputs[i], theta[i])).ravel()
+            scale = 1.0 + np.abs(expected[i]).max()
+            np.testing.assert_allclose(got, expected[i], rtol=0, atol=1e-12 * scale)
+            got_jac = np.asarray(jac(x[i], inputs[i], theta[i]))
+            assert np.all(np.isfinite(got_jac))
+            jscale = 1.0 + np.abs(expected_jac[i]).max()
+            np.testing.assert_allclose(got_jac, expected_jac[i], rtol=0, atol=1e-10 * jscale)
+
+
+def fish_tail_nmpc(horizon: float = 2.0) -> NMPC:
+    return NMPC(fish_tail_dynamics_casadi, fish_cost(), horizon, FISH_TS, R=1e-2,
+                input_bounds=([0.0, -rf.MAX_BIAS], [rf.MAX_AMPLITUDE, rf.MAX_BIAS]),
+                theta=FISH_THETA, n_states=6, n_inputs=2, n_params=11)
+
+
+def tail_to_w(u):
+    return rf.virtual_inputs(u[0], u[1])
+
+
+def test_an_nmpc_in_the_tails_inputs_drives_the_fish_through_its_virtual_inputs():
+    """The plant and the estimator get the virtual inputs of the NMPC's amplitude and
+    bias, which stay inside the tail's range; the certainty-equivalent estimate at each
+    sample is the estimator's replay on the mapped inputs."""
+    plant = rf.robotic_fish(FISH_THETA, rf.OMEGA_A_STUDY)
+    lp = LinearParameterisation(plant)
+    est = OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e8), ts=FISH_TS)
+    theta0 = 1.5 * np.asarray(FISH_THETA)
+    result = run_nmpc(plant, fish_tail_nmpc(), FISH_X0, 4.0, theta0=theta0, estimator=est,
+                      plant_input=tail_to_w)
+    tail = result.info["nmpc_control"]
+    assert tail.shape == (20, 2)
+    assert np.all(tail[:, 0] >= -1e-9) and np.all(tail[:, 0] <= rf.MAX_AMPLITUDE + 1e-9)
+    assert np.all(np.abs(tail[:, 1]) <= rf.MAX_BIAS + 1e-9)
+    np.testing.assert_allclose(result.control, np.asarray(jax.vmap(tail_to_w)(tail)),
+                               rtol=0, atol=1e-15)
+    assert np.any(tail[:, 0] > 0.01)  # the tail flaps
+
+    def replay(state, sample):
+        x, u_prev = sample
+        state = est.update(state, x, u_prev)
+        return state, est.estimate(state)
+
+    u_prev = np.concatenate([np.zeros((1, 2)), result.control[:-1]])
+    _, expected = jax.jit(lambda s, xs, us: jax.lax.scan(replay, s, (xs, us)))(
+        est.init(theta0), jnp.asarray(result.state[:-1]), jnp.asarray(u_prev)
+    )
+    np.testing.assert_allclose(result.info["theta"], np.asarray(expected), rtol=1e-9)
+
+
+def test_bad_plant_inputs_are_refused():
+    plant = rf.robotic_fish(FISH_THETA, rf.OMEGA_A_STUDY)
+    nmpc = fish_tail_nmpc(0.4)
+    with pytest.raises(ValueError, match="cannot be combined with plant_input"):
+        run_nmpc(plant, nmpc, FISH_X0, 1.0, plant_input=tail_to_w, rate_limits=[1.0, 1.0])
+    with pytest.raises(ValueError, match="plant_input must map the NMPC's 2 inputs"):
+        run_nmpc(plant, nmpc, FISH_X0, 1.0, plant_input=lambda u: u[:1])
+    with pytest.raises(TypeError, match="plant_input must be callable"):
+        run_nmpc(plant, nmpc, FISH_X0, 1.0, plant_input="virtual")

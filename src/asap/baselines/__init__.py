@@ -16,6 +16,8 @@ from asap.baselines.nmpc import (
     NMPCInfo,
     NMPCSolution,
     casadi_dynamics,
+    fish_dynamics_casadi,
+    fish_tail_dynamics_casadi,
     glider_dynamics_casadi,
     run_nmpc,
 )
@@ -25,6 +27,8 @@ __all__ = [
     "NMPCInfo",
     "NMPCSolution",
     "casadi_dynamics",
+    "fish_dynamics_casadi",
+    "fish_tail_dynamics_casadi",
     "glider_dynamics_casadi",
     "run_nmpc",
 ]

@@ -24,8 +24,14 @@ The model must be available as CasADi expressions.
 the CasADi transcription of
 [`asap.models.glider.glider_dynamics`][asap.models.glider.glider_dynamics] (the 18 lumped
 parameters), term for term (the regressor of (27)-(29) times ``theta``, the same
-smoothing at rest); the tests check the two agree to 1e-12 on random states, inputs
-and parameters. A [`System`][asap.system.System] built by [`asap.models.glider`][asap.models.glider]
+smoothing at rest), and [`fish_dynamics_casadi`][asap.baselines.nmpc.fish_dynamics_casadi]
+that of the robotic fish's
+[`fish_dynamics`][asap.models.robotic_fish.fish_dynamics]; the tests check each agrees
+with its JAX model to 1e-12 on random states, inputs and parameters.
+[`fish_tail_dynamics_casadi`][asap.baselines.nmpc.fish_tail_dynamics_casadi] drives the
+fish by its tail's amplitude and bias, whose box is exactly what the tail can do; its
+closed loop maps them to the plant's virtual inputs (``run_nmpc(..., plant_input=...)``).
+A [`System`][asap.system.System] built by [`asap.models.glider`][asap.models.glider]
 is recognised ([`casadi_dynamics`][asap.baselines.nmpc.casadi_dynamics]); any other model is passed
 as a callable ``f(x, u, theta)`` on CasADi symbols with its dimensions.
 """
@@ -50,6 +56,7 @@ from asap.compilation import strongly_typed
 from asap.cost import Cost, QuadraticTrackingCost
 from asap.estimation import OnlineEstimator
 from asap.models.glider import SPEED_EPSILON, glider_dynamics
+from asap.models.robotic_fish import OMEGA_A_STUDY
 from asap.simulation import SimulationResult, build_result, plant_step
 from asap.simulation.closed_loop import slow_actuators
 from asap.system import System
@@ -134,6 +141,74 @@ def glider_dynamics_casadi(x, u, theta, speed_epsilon: float = SPEED_EPSILON):
         sum(theta[6 * i + j] * phi for j, phi in enumerate(row)) for i, row in enumerate(rows)
     ]
     return ca.vertcat(v1 * c + v3 * s, -v1 * s + v3 * c, w2, *accelerations)
+
+
+def fish_dynamics_casadi(x, w, theta, omega_a: float = OMEGA_A_STUDY):
+    """The robotic fish in the lumped parameters as CasADi expressions, ``(6, 1)``.
+
+    A transcription of
+    [`asap.models.robotic_fish.fish_dynamics`][asap.models.robotic_fish.fish_dynamics],
+    term for term: the kinematics (30)-(32) and the velocity field (33)-(35) in the
+    virtual inputs ``w``, with the speed and sideslip frozen at 0 at rest through the
+    same double ``if_else`` as the JAX model's double ``where``, so that IPOPT's
+    derivatives stay finite there.
+
+    Parameters
+    ----------
+    x, w, theta:
+        ``(6,)`` state, ``(2,)`` virtual inputs ``(w1, w2)`` and ``(11,)`` lumps, as CasADi
+        column vectors (or anything ``casadi`` indexes).
+    omega_a:
+        Flapping frequency (rad/s); default the paper's study's ``3 pi / 2``.
+
+    See Also
+    --------
+    fish_tail_dynamics_casadi : the same fish in the tail's amplitude and bias, the inputs
+        an NMPC can bound exactly.
+    """
+    ca = _casadi()
+    psi, v1, v2, omega = x[2], x[3], x[4], x[5]
+    sq = v1 * v1 + v2 * v2
+    rest = sq == 0.0
+    speed = ca.if_else(rest, 0.0, ca.sqrt(ca.if_else(rest, 1.0, sq)))
+    beta = ca.if_else(
+        rest, 0.0, ca.atan2(ca.if_else(rest, 0.0, v2), ca.if_else(rest, 1.0, v1))
+    )
+    t11, t12, t13, t14, t21, t22, t23, t24, t31, t32, t33 = (theta[i] for i in range(11))
+    wa2 = omega_a * omega_a
+    c, s = ca.cos(psi), ca.sin(psi)
+    return ca.vertcat(
+        v1 * c - v2 * s,
+        v1 * s + v2 * c,
+        omega,
+        t11 * v2 * omega - t12 * v1 * speed + t13 * v2 * speed * beta + t14 * wa2 * w[0],
+        -t21 * v1 * omega - t22 * v2 * speed - t23 * v1 * speed * beta + t24 * wa2 * w[1],
+        t31 * v1 * v2 - t32 * omega * ca.fabs(omega) - t33 * wa2 * w[1],
+    )
+
+
+def fish_tail_dynamics_casadi(x, u, theta, omega_a: float = OMEGA_A_STUDY):
+    """The robotic fish driven by its tail's flapping amplitude and bias, ``(6, 1)``.
+
+    [`fish_dynamics_casadi`][asap.baselines.nmpc.fish_dynamics_casadi] at the virtual inputs
+    of [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs], ``w1 = a^2 (3 - 3/2 b^2 -
+    3/8 a^2)``, ``w2 = a^2 b``. Not control-affine, which an NMPC does not need: its box
+    ``0 <= a <= MAX_AMPLITUDE``, ``|b| <= MAX_BIAS`` is exactly what the tail can do,
+    where the box on ``w`` that SAC's affine model needs also holds turns without
+    thrust. Run it on the fish [`System`][asap.system.System] with
+    ``run_nmpc(..., plant_input=...)`` mapping ``(a, b)`` to ``w``.
+
+    Parameters
+    ----------
+    x, u, theta:
+        ``(6,)`` state, ``(2,)`` amplitude and bias (rad) and ``(11,)`` lumps.
+    omega_a:
+        Flapping frequency (rad/s).
+    """
+    ca = _casadi()
+    a_sq, bias = u[0] * u[0], u[1]
+    w = ca.vertcat(a_sq * (3.0 - 1.5 * bias * bias - 0.375 * a_sq), a_sq * bias)
+    return fish_dynamics_casadi(x, w, theta, omega_a)
 
 
 _TRANSCRIPTIONS: dict[Callable, Callable] = {glider_dynamics: glider_dynamics_casadi}
@@ -583,6 +658,7 @@ def run_nmpc(
     substeps: int = 10,
     u0=None,
     cost: Cost | None = None,
+    plant_input: Callable[[jax.Array], jax.Array] | None = None,
     progress: bool = False,
     meta: Mapping[str, Any] | None = None,
 ) -> SimulationResult:
@@ -622,6 +698,13 @@ def run_nmpc(
         the bounds): the start of the rate limits.
     cost:
         Cost integrated along the run (default ``nmpc.cost``).
+    plant_input:
+        For an NMPC whose inputs are not the plant's: a jittable map from the NMPC's
+        input to the plant's, ``(m,) -> (plant.n_inputs,)`` (the fish's tail amplitude and
+        bias to its virtual inputs, [`virtual_inputs`][asap.models.robotic_fish.virtual_inputs]).
+        The plant, the recorded control and the estimator get the mapped input; ``u0``
+        and the NMPC's own rate limits stay in the NMPC's inputs. Not with
+        ``rate_limits``, which act on the plant's inputs.
     progress:
         Show a progress bar.
     meta:
@@ -632,18 +715,41 @@ def run_nmpc(
     SimulationResult
         As [`asap.simulate`][asap.simulation.closed_loop.simulate]'s "loop" engine:
         ``cycle_time[k]`` is the wall time of sample ``k``'s estimator update and NMPC solve;
-        ``info`` holds the fields of [`NMPCInfo`][asap.baselines.nmpc.NMPCInfo], and
-        ``commanded_control`` with ``rate_limits``.
+        ``info`` holds the fields of [`NMPCInfo`][asap.baselines.nmpc.NMPCInfo],
+        ``commanded_control`` with ``rate_limits``, and ``nmpc_control`` (the NMPC's own
+        inputs, ``(K, m)``) with ``plant_input``.
     """
     if not isinstance(plant, System):
         raise TypeError(f"plant must be an asap.System, got {type(plant).__name__}")
     if not isinstance(nmpc, NMPC):
         raise TypeError(f"nmpc must be an asap.baselines.NMPC, got {type(nmpc).__name__}")
-    if plant.n_states != nmpc.n_states or plant.n_inputs != nmpc.n_inputs:
-        raise ValueError(
-            f"plant has {plant.n_states} states and {plant.n_inputs} inputs but the NMPC's "
-            f"model has {nmpc.n_states} and {nmpc.n_inputs}"
-        )
+    if plant_input is None:
+        if plant.n_states != nmpc.n_states or plant.n_inputs != nmpc.n_inputs:
+            raise ValueError(
+                f"plant has {plant.n_states} states and {plant.n_inputs} inputs but the "
+                f"NMPC's model has {nmpc.n_states} and {nmpc.n_inputs}"
+            )
+        to_plant = None
+    else:
+        if plant.n_states != nmpc.n_states:
+            raise ValueError(
+                f"plant has {plant.n_states} states but the NMPC's model has {nmpc.n_states}"
+            )
+        if rate_limits is not None:
+            raise ValueError(
+                "rate_limits act on the plant's inputs and cannot be combined with "
+                "plant_input; give the NMPC its own rate_limits instead"
+            )
+        if not callable(plant_input):
+            raise TypeError(f"plant_input must be callable, got {type(plant_input).__name__}")
+        to_plant = jax.jit(plant_input)
+        probe = np.asarray(to_plant(jnp.asarray(np.clip(np.zeros(nmpc.n_inputs), nmpc.lower,
+                                                        nmpc.upper))))
+        if probe.shape != (plant.n_inputs,):
+            raise ValueError(
+                f"plant_input must map the NMPC's {nmpc.n_inputs} inputs to the plant's "
+                f"{plant.n_inputs}, got shape {probe.shape}"
+            )
     x0 = as_vector("x0", x0, plant.n_states)
     t_final = as_positive("t_final", t_final)
     if not isinstance(substeps, int | np.integer) or substeps < 1:
@@ -668,10 +774,12 @@ def run_nmpc(
     if K < 1:
         raise ValueError(f"t_final ({t_final}) must be at least one sample ts ({ts})")
     actuator = np.clip(
-        np.zeros(plant.n_inputs) if u0 is None else as_vector("u0", u0, plant.n_inputs),
+        np.zeros(nmpc.n_inputs) if u0 is None else as_vector("u0", u0, nmpc.n_inputs),
         nmpc.lower,
         nmpc.upper,
     )
+    # the plant's input over the last sample (its mean, for a ramp)
+    applied = actuator if to_plant is None else np.asarray(to_plant(jnp.asarray(actuator)))
     plant_theta = jnp.asarray(plant.params)
     step = jax.jit(lambda t, x, u: plant_step(plant, cost, plant_theta, t, x, u, ts, substeps))
     n_rows = 0
@@ -687,15 +795,14 @@ def run_nmpc(
         # counters, ``update``'s ``eps``): a jitted function fed its own output would
         # compile again inside the timed loop
         est_state = strongly_typed(estimator.init(theta))
-        jax.block_until_ready(update(est_state, jnp.asarray(x0), jnp.asarray(actuator)))
+        jax.block_until_ready(update(est_state, jnp.asarray(x0), jnp.asarray(applied)))
     # compile outside the timed loop
-    jax.block_until_ready(step(0.0, jnp.asarray(x0), jnp.asarray(actuator)))
+    jax.block_until_ready(step(0.0, jnp.asarray(x0), jnp.asarray(applied)))
     nmpc.reset()
     # slow actuators ramp toward the command, as for every controller of asap.simulate
     follow = None if rates is None else jax.jit(
         slow_actuators(plant, cost, plant_theta, rates, ts, substeps)
     )
-    applied = actuator  # the input over the last sample (its mean, for a ramp)
 
     iterator = range(K)
     if progress:
@@ -709,7 +816,7 @@ def run_nmpc(
         if bad:
             xs.append(x)
             us.append(np.zeros(plant.n_inputs))
-            commands.append(np.zeros(plant.n_inputs))
+            commands.append(np.zeros(nmpc.n_inputs))
             dcosts.append(0.0)
             bads.append(True)
             cycle_times.append(0.0)
@@ -724,7 +831,8 @@ def run_nmpc(
         cycle_times.append(time.perf_counter() - start)
         command = solution.control
         if follow is None:
-            u = reached = command
+            reached = command
+            u = command if to_plant is None else np.asarray(to_plant(jnp.asarray(command)))
             x_next, dcost = step(t, jnp.asarray(x), jnp.asarray(u))
         else:
             x_next, dcost, u, reached = follow(
@@ -775,9 +883,12 @@ def run_nmpc(
     }
     if meta:
         meta_all.update(dict(meta))
-    return build_result(
+    result = build_result(
         plant, cost, ts, x0, np.stack(xs), np.stack(us), np.asarray(dcosts), infos,
         np.asarray(bads), np.asarray(cycle_times), substeps=substeps, engine="loop",
         timing="per-cycle", meta=meta_all,
         commands=None if rates is None else np.stack(commands), rate_limits=rates,
     )
+    if to_plant is not None:
+        result.info["nmpc_control"] = np.stack(commands)
+    return result
