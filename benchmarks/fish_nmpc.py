@@ -7,8 +7,10 @@ amplitude and bias (`fish_tail_dynamics_casadi`), whose box is exactly what the 
 do, and the plant gets their virtual inputs: unlike SAC, it needs neither an affine model
 nor an input map. Reports per horizon and start the position RMSE over the run and over
 the second lap, whether the fish lost the circle (second lap above `TRACKING_BOUND`), and
-the median and 95th percentile of IPOPT's time per sample. Writes one JSON file with the
-machine. SAC's oracle from the same starts is in the fish studies' `oracle_starts.json`.
+the median and 95th percentile of IPOPT's time per sample. In the same process it times
+the study's second-order SAC (the oracle, the paper's cost) from the reference's start,
+cycle by cycle in `asap.simulate`'s loop, for the ratio. Writes one JSON file with the
+machine. SAC's oracle from the same starts is in `fish-heading/weights.json`.
 
 Run: ``python benchmarks/fish_nmpc.py --json FILE [--horizons 10 20] [--starts NAME ...]``.
 """
@@ -25,7 +27,9 @@ from fish_basin import second_lap_rmse
 from asap._io import write_json
 from asap.baselines import NMPC, fish_tail_dynamics_casadi, run_nmpc
 from asap.provenance import machine_info
+from asap.simulation import simulate
 from asap.studies import fish
+from asap.studies.controllers import study_controller
 from asap.studies.metrics import position_error
 
 # the module, not the factory function that asap.models re-exports under its name
@@ -58,10 +62,14 @@ def main() -> None:
             parser.error(f"--horizons: {horizon:g} s is not a positive multiple of "
                          f"the sample period {fish.TS:g} s")
     machine = machine_info()
-    theta = np.asarray(fish.fish_model().params)
-    plant = fish.fish_plant()
-    cost = fish.fish_cost()
+    spec = fish.fish_spec(oracle_starts=False)
+    theta, plant, cost = np.asarray(spec.theta_star), spec.plant, fish.fish_cost()
     bounds = ([0.0, -rf.MAX_BIAS], [rf.MAX_AMPLITUDE, rf.MAX_BIAS])
+    sac = study_controller(spec, fish.fish_config(), order=2, adaptive=False)
+    timed = simulate(plant, sac, np.asarray(fish.X0), fish.DURATION, theta=theta)
+    sac_cycle_ms = float(np.median(timed.cycle_time) * 1e3)
+    sac_rmse = float(np.sqrt(np.mean(position_error(timed, (0, 1)) ** 2)))
+    print(f"SAC (second order), on the reference: {sac_cycle_ms:.2f} ms per cycle", flush=True)
     rows = []
     for horizon in args.horizons:
         nmpc = NMPC(fish_tail_dynamics_casadi, cost, horizon, fish.TS, R=R_TAIL,
@@ -93,6 +101,7 @@ def main() -> None:
                    + ("" if args.starts == names else
                       " --starts " + " ".join(f"'{s}'" for s in args.starts)),
         "tracking_bound_m": fish.TRACKING_BOUND, "R_tail": R_TAIL,
+        "sac_cycle_median_ms": sac_cycle_ms, "sac_rmse_position_m": sac_rmse,
         "casadi": casadi.__version__,
         "runs": rows,
     })

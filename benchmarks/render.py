@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import re
+import statistics
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -381,6 +382,47 @@ def fish_heading_weights() -> str:
     ])
 
 
+def fish_nmpc_starts() -> str:
+    """The oracle from its eight starts under SAC (both costs) and under NMPC at each
+    horizon: second-lap RMSE per start, the starts tracked, NMPC's solve time."""
+    nmpc = load("fish-nmpc/starts.json")
+    sac = load("fish-heading/weights.json")
+    columns: list[tuple[str, dict[str, dict]]] = []
+    for weight, label in ((0.0, "SAC, the paper's cost"), (300.0, "SAC, heading cost")):
+        runs = {r["start"]: r for r in sac["runs"] if r["weight"] == weight}
+        if runs:
+            columns.append((label, runs))
+    horizons = sorted({r["horizon_s"] for r in nmpc["runs"]})
+    for horizon in horizons:
+        runs = {r["start"]: r for r in nmpc["runs"] if r["horizon_s"] == horizon}
+        columns.append((f"NMPC, T = {horizon:g} s", runs))
+    starts = [r["start"] for r in nmpc["runs"] if r["horizon_s"] == horizons[0]]
+
+    def cell(run: dict | None) -> str:
+        if run is None:
+            return "n/a"
+        lap = num(run["second_lap_rmse_m"])
+        return f"{lap} (lost)" if run["lost_circle"] else lap
+
+    body = [[start] + [cell(runs.get(start)) for _, runs in columns] for start in starts]
+    body.append(["starts tracked"] + [
+        f"{sum(not runs[s]['lost_circle'] for s in starts if s in runs)} of "
+        f"{sum(s in runs for s in starts)}" for _, runs in columns])
+    solve = ["" if not label.startswith("NMPC") else
+             f"{statistics.median(runs[s]['solve_median_ms'] for s in starts):.0f} ms"
+             for label, runs in columns]
+    body.append(["IPOPT per sample, median of the starts' medians"] + solve)
+    return "\n".join([
+        "Second-lap position RMSE in m of the fish's oracle (true parameters) from its eight "
+        f"starts, 360 s (lost: above {nmpc['tracking_bound_m']:g} m). SAC at the study's "
+        "10 s horizon; NMPC on the tail's amplitude and bias, the paper's cost, "
+        f"R = {nmpc['R_tail']:g}:", "",
+        table(["start", *[label for label, _ in columns]], body), "",
+        provenance(nmpc["machine"], f"`{nmpc['command']}`"),
+        provenance(sac["machine"], f"`{sac['command']}`"),
+    ])
+
+
 def cart_pendulum_table() -> str:
     data = load("cart-pendulum/metrics.json")
     body = []
@@ -647,6 +689,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "fish-basin": fish_basin,
     "fish-lost": fish_lost,
     "fish-heading-weights": fish_heading_weights,
+    "fish-nmpc-starts": fish_nmpc_starts,
     "bench-cycles": bench_cycles,
     "bench-horizon": bench_horizon,
     "bench-nmpc": bench_nmpc,
