@@ -20,7 +20,6 @@ import argparse
 import json
 import math
 import re
-import statistics
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -384,23 +383,27 @@ def fish_heading_weights() -> str:
 
 def fish_nmpc_starts() -> str:
     """The oracle from its eight starts under SAC (both costs) and under NMPC at each
-    horizon: second-lap RMSE per start, the starts tracked, NMPC's solve time."""
-    nmpc = load("fish-nmpc/starts.json")
+    horizon measured (every file of ``fish-nmpc/``): second-lap RMSE per start, the starts
+    tracked, the time per sample."""
+    main = load("fish-nmpc/starts.json")  # every start, and SAC timed beside the NMPC
+    nmpc = [main] + [load(f"fish-nmpc/{f.name}") for f in
+                     sorted((RESULTS / "fish-nmpc").glob("*.json")) if f.name != "starts.json"]
     sac = load("fish-heading/weights.json")
     columns: list[tuple[str, dict[str, dict]]] = []
     for weight, label in ((0.0, "SAC, the paper's cost"), (300.0, "SAC, heading cost")):
         runs = {r["start"]: r for r in sac["runs"] if r["weight"] == weight}
         if runs:
             columns.append((label, runs))
-    horizons = sorted({r["horizon_s"] for r in nmpc["runs"]})
+    horizons = sorted({r["horizon_s"] for data in nmpc for r in data["runs"]})
     for horizon in horizons:
-        runs = {r["start"]: r for r in nmpc["runs"] if r["horizon_s"] == horizon}
+        runs = {r["start"]: r for data in nmpc for r in data["runs"]
+                if r["horizon_s"] == horizon}
         columns.append((f"NMPC, T = {horizon:g} s", runs))
-    starts = [r["start"] for r in nmpc["runs"] if r["horizon_s"] == horizons[0]]
+    starts = [r["start"] for r in main["runs"] if r["horizon_s"] == horizons[0]]
 
     def cell(run: dict | None) -> str:
         if run is None:
-            return "n/a"
+            return "not run"
         lap = num(run["second_lap_rmse_m"])
         return f"{lap} (lost)" if run["lost_circle"] else lap
 
@@ -408,17 +411,22 @@ def fish_nmpc_starts() -> str:
     body.append(["starts tracked"] + [
         f"{sum(not runs[s]['lost_circle'] for s in starts if s in runs)} of "
         f"{sum(s in runs for s in starts)}" for _, runs in columns])
-    solve = ["" if not label.startswith("NMPC") else
-             f"{statistics.median(runs[s]['solve_median_ms'] for s in starts):.0f} ms"
-             for label, runs in columns]
-    body.append(["IPOPT per sample, median of the starts' medians"] + solve)
+    home = starts[0]
+    body.append(["on the reference: RMSE over the run"] + [
+        num(runs[home]["rmse_position_m"], 4) if home in runs else "not run"
+        for _, runs in columns])
+    body.append(["time per sample from the reference's start, median"] + [
+        ms(main["sac_cycle_median_ms"]) if label == "SAC, the paper's cost"
+        else f"{runs[home]['solve_median_ms']:.0f} ms" if label.startswith("NMPC") and home in runs
+        else "" for label, runs in columns])
     return "\n".join([
         "Second-lap position RMSE in m of the fish's oracle (true parameters) from its eight "
-        f"starts, 360 s (lost: above {nmpc['tracking_bound_m']:g} m). SAC at the study's "
-        "10 s horizon; NMPC on the tail's amplitude and bias, the paper's cost, "
-        f"R = {nmpc['R_tail']:g}:", "",
+        f"starts, 360 s (lost: above {main['tracking_bound_m']:g} m). SAC at the study's "
+        "10 s horizon; NMPC on the tail's amplitude and bias with the paper's cost and "
+        f"R = {main['R_tail']:g}. SAC's time is a cycle of `asap.simulate`'s loop, the "
+        "NMPC's IPOPT's solve:", "",
         table(["start", *[label for label, _ in columns]], body), "",
-        provenance(nmpc["machine"], f"`{nmpc['command']}`"),
+        *[provenance(data["machine"], f"`{data['command']}`") for data in nmpc],
         provenance(sac["machine"], f"`{sac['command']}`"),
     ])
 
