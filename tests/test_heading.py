@@ -30,6 +30,11 @@ def unicycle(x, u, theta):
     ])
 
 
+def vehicle() -> asap.System:
+    return asap.System(unicycle, 6, 2, {"drag": 0.5, "sway_drag": 2.0},
+                       input_bounds=([0.0, -1.0], [2.0, 1.0]))
+
+
 def course(t):
     return 0.1 * t
 
@@ -110,8 +115,7 @@ def test_with_weights_leaves_the_original_cost_as_it_was():
 
 
 def test_sac_carries_the_filter_in_its_state_and_keeps_it_when_r_changes():
-    system = asap.System(unicycle, 6, 2, {"drag": 0.5, "sway_drag": 2.0},
-                         input_bounds=([0.0, -1.0], [2.0, 1.0]))
+    system = vehicle()
     sac = asap.SAC(system, heading_cost(), 2.0, 0.1, R=np.eye(2))
     x = state(v1=0.6, v2=-0.1)
     s0 = sac.init_state()
@@ -150,8 +154,7 @@ def test_a_heading_cost_behind_slow_actuators_still_observes_the_vehicle():
     state and keeps its filter in the controller's state."""
     from asap.actuators import with_actuators
 
-    system = asap.System(unicycle, 6, 2, {"drag": 0.5, "sway_drag": 2.0},
-                         input_bounds=([0.0, -1.0], [2.0, 1.0]))
+    system = vehicle()
     actuated = with_actuators(system, rate_limits=[1.0, 1.0])
     lifted = actuated.lift_cost(heading_cost())
     sac = asap.SAC(actuated, lifted, 2.0, 0.1, R=np.eye(2))
@@ -166,12 +169,8 @@ def test_a_heading_cost_behind_slow_actuators_still_observes_the_vehicle():
 def test_the_adaptive_loop_keeps_the_filter_when_r_changes():
     from asap.estimation import DiscreteRLS, LinearParameterisation, OnlineEstimator
 
-    system = asap.System(unicycle, 6, 2, {"drag": 0.5, "sway_drag": 2.0},
-                         input_bounds=([0.0, -1.0], [2.0, 1.0]))
-    cost = HeadingCost(
-        QuadraticTrackingCost([1.0, 1.0, 0, 0, 0, 0], [2.0, 2.0, 0, 0, 0, 0],
-                              lambda t: jnp.array([t, 0.0, 0.0, 0.0, 0.0, 0.0])),
-        course, WEIGHT, heading=2, velocity=(3, 4), window=WINDOW)
+    system = vehicle()
+    cost = heading_cost()
     lp = LinearParameterisation(system)
     loop = asap.AdaptiveSAC(asap.SAC(system, cost, 2.0, 0.1, R=np.eye(2)),
                             OnlineEstimator(lp, DiscreteRLS(lp.n_unknown, p0=1e2), ts=0.1))

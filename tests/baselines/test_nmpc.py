@@ -50,6 +50,23 @@ def position_rmse(result: SimulationResult) -> float:
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
 
 
+def replayed_estimates(est: OnlineEstimator, theta0, result: SimulationResult) -> np.ndarray:
+    """The estimate at each sample of ``result``: the estimator from ``theta0`` updated
+    with each measured state and the control the plant held over the sample before (none
+    before the first)."""
+
+    def replay(state, sample):
+        x, u_prev = sample
+        state = est.update(state, x, u_prev)
+        return state, est.estimate(state)
+
+    u_prev = np.concatenate([np.zeros((1, result.control.shape[1])), result.control[:-1]])
+    _, expected = jax.jit(lambda s, xs, us: jax.lax.scan(replay, s, (xs, us)))(
+        est.init(theta0), jnp.asarray(result.state[:-1]), jnp.asarray(u_prev)
+    )
+    return np.asarray(expected)
+
+
 # ---------------------------------------------------------------------- the model
 def _random_points(count: int, seed: int = 0):
     """Gliding states, backward motion (the other atan2 branch) and rest; inputs in
@@ -205,16 +222,7 @@ def test_adaptive_variant_passes_each_estimate(nmpc, plant):
     assert not np.allclose(used[-1], theta0)
     assert np.any(np.isfinite(result.info["prediction_error"]))
 
-    def replay(state, sample):
-        x, u_prev = sample
-        state = est.update(state, x, u_prev)
-        return state, est.estimate(state)
-
-    u_prev = np.concatenate([np.zeros((1, 2)), result.control[:-1]])
-    _, expected = jax.jit(lambda s, xs, us: jax.lax.scan(replay, s, (xs, us)))(
-        est.init(theta0), jnp.asarray(result.state[:-1]), jnp.asarray(u_prev)
-    )
-    np.testing.assert_allclose(used, np.asarray(expected), rtol=1e-9)
+    np.testing.assert_allclose(used, replayed_estimates(est, theta0, result), rtol=1e-9)
 
 
 def test_callable_model_matches_the_system(nmpc, plant):
@@ -372,16 +380,8 @@ def test_an_nmpc_in_the_tails_inputs_drives_the_fish_through_its_virtual_inputs(
                                rtol=0, atol=1e-15)
     assert np.any(tail[:, 0] > 0.01)  # the tail flaps
 
-    def replay(state, sample):
-        x, u_prev = sample
-        state = est.update(state, x, u_prev)
-        return state, est.estimate(state)
-
-    u_prev = np.concatenate([np.zeros((1, 2)), result.control[:-1]])
-    _, expected = jax.jit(lambda s, xs, us: jax.lax.scan(replay, s, (xs, us)))(
-        est.init(theta0), jnp.asarray(result.state[:-1]), jnp.asarray(u_prev)
-    )
-    np.testing.assert_allclose(result.info["theta"], np.asarray(expected), rtol=1e-9)
+    np.testing.assert_allclose(result.info["theta"], replayed_estimates(est, theta0, result),
+                               rtol=1e-9)
 
 
 def test_bad_plant_inputs_are_refused():
